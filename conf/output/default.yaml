@@ -1,0 +1,4 @@
+defaults:
+  - base_output
+  - _self_
+dir: null   # null: Hydra's run folder (outputs/DATE/TIME)

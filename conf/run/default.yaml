@@ -1,0 +1,3 @@
+defaults:
+  - base_run
+  - _self_

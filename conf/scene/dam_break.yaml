@@ -1,0 +1,6 @@
+# The report's 2D dam break: tank 5.366 m, water column 2 m x 1 m, Tait (gamma 7, c0 50 m/s).
+defaults:
+  - base_dam_break
+  - _self_
+H_over_dx: 40
+t_end: 0.7

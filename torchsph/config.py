@@ -1,0 +1,129 @@
+"""Typed (structured) configs for Hydra. Unknown keys are rejected; values are checked in
+``validate`` before any particle is made. Hydra keys equal the parameter names they set.
+
+Groups: scene (one dataclass per scene, registered by the scene module), solver, output, run.
+Top-level keys: device (cpu | cuda), dtype (float32 | float64), seed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from omegaconf import MISSING
+
+
+@dataclass
+class SolverConfig:
+    kernel: str = "wendland_c2"  # cubic_spline | wendland_c2
+    h_over_dx: float = 1.3  # smoothing length h = h_over_dx * dx
+    integrator: str = "tvd_rk3"  # tvd_rk3 | euler
+    cfl: float = 0.25  # dt <= cfl * h / (c + |v|)_max
+    force_cfl: float = 0.25  # dt <= force_cfl * sqrt(h / |a|_max)
+    viscous_cfl: float = 0.125  # dt <= viscous_cfl * h^2 / nu (scenes with a physical viscosity)
+    dt: Optional[float] = None  # fixed time step (s); None: adaptive
+    neighbors: str = "auto"  # auto (cuda on GPUs, torch on CPUs) | torch | cuda | torch_cluster
+    cell_hash: str = "linear"  # linear | morton
+    skin: float = 0.1  # neighbour-list skin, in units of h (the list is reused over RK stages)
+    rebuild_every: int = 1  # neighbour list rebuilt every n steps (skin must cover n steps)
+    neighbor_safety: float = 1.5  # capacity safety factor at allocation
+    max_neighbors: Optional[int] = None  # None: sized from the initial state
+    compile: bool = False  # torch.compile the right-hand side
+
+
+@dataclass
+class OutputConfig:
+    dir: Optional[str] = None  # None: Hydra's run folder
+    frame_dt: Optional[float] = None  # time between frames (s); None: the scene's default
+    trajectory: bool = True  # write trajectory.h5 + trajectory.xdmf
+    plots: bool = True  # write PNG pictures at the end
+    progress: bool = True  # progress bar on stderr
+
+
+@dataclass
+class RunConfig:
+    checkpoint_every: Optional[float] = None  # simulated seconds between checkpoints; None: off
+    resume: Any = False  # false | true (latest checkpoint in output.dir) | path to a checkpoint
+    sync_every: int = 0  # max steps between host checks; 0: once per frame
+    max_steps: Optional[int] = None  # stop after this many steps (None: run to t_end)
+    density_bounds: tuple[float, float] = (0.5, 2.0)  # allowed rho/rho0 for fluid particles
+    traceback: bool = False  # print full Python tracebacks on errors
+
+
+@dataclass
+class Config:
+    scene: Any = MISSING
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    device: str = "cpu"
+    dtype: str = "float32"
+    seed: int = 0
+
+
+class ConfigError(ValueError):
+    """A config value that cannot run; the message is one line for the user."""
+
+
+def register_configs() -> None:
+    """Register the schemas with Hydra's ConfigStore (scene schemas register themselves)."""
+    from hydra.core.config_store import ConfigStore
+
+    from .scenes import SCENES
+
+    cs = ConfigStore.instance()
+    cs.store(name="base_config", node=Config)
+    cs.store(group="solver", name="base_solver", node=SolverConfig)
+    cs.store(group="output", name="base_output", node=OutputConfig)
+    cs.store(group="run", name="base_run", node=RunConfig)
+    for name, (cfg_cls, _) in SCENES.items():
+        cs.store(group="scene", name=f"base_{name}", node=cfg_cls)
+
+
+def validate(cfg) -> None:
+    """Check the whole config before any particle is made; raises ConfigError with one line."""
+    import torch
+
+    from .integrators import INTEGRATORS
+    from .kernels import KERNELS
+    from .scenes import SCENES
+
+    s = cfg.solver
+    if cfg.scene.name not in SCENES:
+        raise ConfigError(f"unknown scene {cfg.scene.name!r}; choose one of {sorted(SCENES)}")
+    if s.kernel not in KERNELS:
+        raise ConfigError(f"unknown kernel {s.kernel!r}; choose one of {sorted(KERNELS)}")
+    if s.integrator not in INTEGRATORS:
+        raise ConfigError(f"unknown integrator {s.integrator!r}; choose one of {sorted(INTEGRATORS)}")
+    if s.neighbors not in ("auto", "torch", "cuda", "torch_cluster"):
+        raise ConfigError(f"unknown neighbour backend {s.neighbors!r}; choose auto, torch, cuda or torch_cluster")
+    if s.cell_hash not in ("linear", "morton"):
+        raise ConfigError(f"unknown cell hash {s.cell_hash!r}; choose linear or morton")
+    for key in ("h_over_dx", "cfl", "force_cfl", "viscous_cfl", "neighbor_safety"):
+        if not getattr(s, key) > 0:
+            raise ConfigError(f"solver.{key} must be positive, got {getattr(s, key)}")
+    if s.cfl > 1.0:
+        raise ConfigError(f"solver.cfl={s.cfl} is above 1: the explicit scheme is unstable there")
+    if s.skin < 0:
+        raise ConfigError(f"solver.skin must be >= 0, got {s.skin}")
+    if s.rebuild_every < 1:
+        raise ConfigError(f"solver.rebuild_every must be >= 1, got {s.rebuild_every}")
+    if s.dt is not None and not s.dt > 0:
+        raise ConfigError(f"solver.dt must be positive (or null for adaptive), got {s.dt}")
+    if cfg.dtype not in ("float32", "float64"):
+        raise ConfigError(f"unknown dtype {cfg.dtype!r}; choose float32 or float64")
+    if cfg.device not in ("cpu", "cuda") and not str(cfg.device).startswith("cuda:"):
+        raise ConfigError(f"unknown device {cfg.device!r}; choose cpu or cuda")
+    if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device={cfg.device} asked for, but no CUDA GPU is available here (use device=cpu)")
+    if s.neighbors == "cuda" and not str(cfg.device).startswith("cuda"):
+        raise ConfigError("solver.neighbors=cuda needs device=cuda")
+    if not cfg.scene.t_end > 0:
+        raise ConfigError(f"scene.t_end must be positive, got {cfg.scene.t_end}")
+    if cfg.output.frame_dt is not None and not cfg.output.frame_dt > 0:
+        raise ConfigError(f"output.frame_dt must be positive, got {cfg.output.frame_dt}")
+    lo, hi = cfg.run.density_bounds
+    if not 0 < lo < 1 < hi:
+        raise ConfigError(f"run.density_bounds must satisfy 0 < lo < 1 < hi, got {list(cfg.run.density_bounds)}")
+    if cfg.run.checkpoint_every is not None and not cfg.run.checkpoint_every > 0:
+        raise ConfigError(f"run.checkpoint_every must be positive, got {cfg.run.checkpoint_every}")
+    SCENES[cfg.scene.name][0].validate(cfg.scene)

@@ -1,0 +1,60 @@
+"""The computational domain: an axis-aligned box [lo, hi) (m) with optional periodic axes.
+
+Non-periodic axes only bound the cell grid (particles outside it are clamped into the border
+cells, which keeps the neighbour search exact, see ``neighbors``); periodic axes wrap positions
+and use minimum-image pair displacements.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class Domain:
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    periodic: tuple[bool, ...] = ()
+
+    def __post_init__(self):
+        if len(self.lo) != len(self.hi):
+            raise ValueError("domain lo and hi must have the same length")
+        if not self.periodic:
+            object.__setattr__(self, "periodic", (False,) * len(self.lo))
+        if len(self.periodic) != len(self.lo):
+            raise ValueError("domain periodic flags must match its dimension")
+        if any(h <= l for l, h in zip(self.lo, self.hi)):
+            raise ValueError(f"empty domain: lo={self.lo}, hi={self.hi}")
+
+    @property
+    def dim(self) -> int:
+        return len(self.lo)
+
+    @property
+    def any_periodic(self) -> bool:
+        return any(self.periodic)
+
+    @property
+    def length(self) -> tuple[float, ...]:
+        return tuple(h - l for l, h in zip(self.lo, self.hi))
+
+    def _box(self, like: torch.Tensor):
+        L = torch.tensor(self.length, dtype=like.dtype, device=like.device)
+        per = torch.tensor(self.periodic, device=like.device)
+        return L, per
+
+    def displacement(self, dr: torch.Tensor) -> torch.Tensor:
+        """Minimum-image displacement x_i - x_j on periodic axes; unchanged otherwise. dr: (..., dim)."""
+        if not self.any_periodic:
+            return dr
+        L, per = self._box(dr)
+        return torch.where(per, dr - L * torch.round(dr / L), dr)
+
+    def wrap(self, pos: torch.Tensor) -> torch.Tensor:
+        """Positions wrapped into [lo, hi) on periodic axes. pos: (N, dim)."""
+        if not self.any_periodic:
+            return pos
+        L, per = self._box(pos)
+        lo = torch.tensor(self.lo, dtype=pos.dtype, device=pos.device)
+        return torch.where(per, lo + torch.remainder(pos - lo, L), pos)

@@ -1,0 +1,53 @@
+"""Time integrators over the evolved fields (pos, vel, rho, e); the stage schedule lives here,
+the per-particle formulas in ``terms``.
+
+An integrator is ``step(rhs, advance, s, t, dt) -> s`` where
+  rhs(s, t) -> (s_with_boundary, Rates)   the right-hand side L(u, t) at stage time t,
+  advance(s, rates, dt) -> s + dt L        (fluid particles only, EOS evaluated after).
+
+tvd_rk3: third-order TVD Runge-Kutta of Shu & Osher (1988):
+  u1 = u0 + dt L(u0, t)
+  u2 = 3/4 u0 + 1/4 (u1 + dt L(u1, t + dt))
+  u3 = 1/3 u0 + 2/3 (u2 + dt L(u2, t + dt/2))
+Stage nodes are t, t + dt and t + dt/2 (not t + dt/3, 2dt/3): what matters for time-dependent
+sources such as a beam pulse; the test suite checks third order on a non-autonomous ODE.
+euler: forward Euler, u1 = u0 + dt L(u0, t) (first order, for convergence studies).
+"""
+from __future__ import annotations
+
+from .state import EVOLVED, ParticleState
+
+
+def blend(a: ParticleState, b: ParticleState, wa: float, wb: float) -> ParticleState:
+    """wa * a + wb * b on the evolved fields; other fields taken from b."""
+    ch = {}
+    for name in EVOLVED:
+        x, y = getattr(a, name), getattr(b, name)
+        if x is not None:
+            ch[name] = wa * x + wb * y
+    return b.replace(**ch)
+
+
+def tvd_rk3(rhs, advance, s0: ParticleState, t, dt):
+    s0, r0 = rhs(s0, t)
+    s1 = advance(s0, r0, dt)
+    s1, r1 = rhs(s1, t + dt)
+    s2 = blend(s0, advance(s1, r1, dt), 0.75, 0.25)
+    s2, r2 = rhs(s2, t + 0.5 * dt)
+    s3 = blend(s0, advance(s2, r2, dt), 1.0 / 3.0, 2.0 / 3.0)
+    return s3, r0
+
+
+def euler(rhs, advance, s0: ParticleState, t, dt):
+    s0, r0 = rhs(s0, t)
+    return advance(s0, r0, dt), r0
+
+
+INTEGRATORS = {"tvd_rk3": (tvd_rk3, 3), "euler": (euler, 1)}
+
+
+def make_integrator(name: str):
+    """(step function, number of right-hand-side evaluations per step)."""
+    if name not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {name!r}; choose one of {sorted(INTEGRATORS)}")
+    return INTEGRATORS[name]

@@ -1,0 +1,102 @@
+"""Smoothing kernels W(r, h) with compact support 2h, normalised in 1, 2 and 3 dimensions.
+
+Contract: a kernel is a frozen object with
+  ``w(r, h)``           W(r, h)                                   [1/m^dim]
+  ``dw_dr(r, h)``       dW/dr                                     [1/m^(dim+1)]
+  ``grad_factor(r, h)`` (1/r) dW/dr, finite at r -> 0, so that
+                        grad_i W_ij = grad_factor(r_ij) * r_ij     [1/m^(dim+2)]
+  ``support``           support radius in units of h (2 for both kernels here).
+All functions take tensors ``r >= 0`` of any shape and a float ``h``; they are pure torch
+elementwise code (fusable by torch.compile) and vanish for r >= 2h.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+SUPPORT = 2.0  # support radius in units of h, for every kernel in this module
+
+
+@dataclass(frozen=True)
+class CubicSpline:
+    """M4 cubic B-spline (Monaghan & Lattanzio 1985), q = r/h:
+
+    W = sigma_d / h^d * { 1 - 3/2 q^2 + 3/4 q^3   (0 <= q < 1)
+                        { 1/4 (2 - q)^3           (1 <= q < 2)
+                        { 0                       (q >= 2)
+    sigma_1 = 2/3, sigma_2 = 10/(7 pi), sigma_3 = 1/pi.
+    """
+
+    dim: int
+    support: float = SUPPORT
+
+    @property
+    def sigma(self) -> float:
+        return {1: 2.0 / 3.0, 2: 10.0 / (7.0 * math.pi), 3: 1.0 / math.pi}[self.dim]
+
+    def w(self, r: torch.Tensor, h: float) -> torch.Tensor:
+        q = r / h
+        a = (2.0 - q).clamp(min=0.0)
+        b = (1.0 - q).clamp(min=0.0)
+        # 1/4 (2-q)^3 - (1-q)^3 reproduces the inner branch for q < 1
+        return (self.sigma / h**self.dim) * (0.25 * a**3 - b**3)
+
+    def dw_dr(self, r: torch.Tensor, h: float) -> torch.Tensor:
+        q = r / h
+        a = (2.0 - q).clamp(min=0.0)
+        b = (1.0 - q).clamp(min=0.0)
+        return (self.sigma / h ** (self.dim + 1)) * (-0.75 * a**2 + 3.0 * b**2)
+
+    def grad_factor(self, r: torch.Tensor, h: float) -> torch.Tensor:
+        q = r / h
+        # f'(q)/q: -3 + 9/4 q on [0,1); -3/4 (2-q)^2 / q on [1,2)
+        inner = -3.0 + 2.25 * q
+        outer = -0.75 * (2.0 - q).clamp(min=0.0) ** 2 / q.clamp(min=1.0)
+        return (self.sigma / h ** (self.dim + 2)) * torch.where(q < 1.0, inner, outer)
+
+
+@dataclass(frozen=True)
+class WendlandC2:
+    """Wendland C2 kernel (Wendland 1995; Dehnen & Aly 2012 normalisation), q = r/h, support 2h:
+
+    d = 2, 3:  W = alpha_d / h^d (1 - q/2)^4 (2 q + 1),     alpha_2 = 7/(4 pi), alpha_3 = 21/(16 pi)
+    d = 1:     W = alpha_1 / h   (1 - q/2)^3 (3/2 q + 1),   alpha_1 = 5/8
+    """
+
+    dim: int
+    support: float = SUPPORT
+
+    @property
+    def alpha(self) -> float:
+        return {1: 5.0 / 8.0, 2: 7.0 / (4.0 * math.pi), 3: 21.0 / (16.0 * math.pi)}[self.dim]
+
+    def w(self, r: torch.Tensor, h: float) -> torch.Tensor:
+        q = r / h
+        t = (1.0 - 0.5 * q).clamp(min=0.0)
+        if self.dim == 1:
+            return (self.alpha / h) * t**3 * (1.5 * q + 1.0)
+        return (self.alpha / h**self.dim) * t**4 * (2.0 * q + 1.0)
+
+    def dw_dr(self, r: torch.Tensor, h: float) -> torch.Tensor:
+        return self.grad_factor(r, h) * r
+
+    def grad_factor(self, r: torch.Tensor, h: float) -> torch.Tensor:
+        q = r / h
+        t = (1.0 - 0.5 * q).clamp(min=0.0)
+        if self.dim == 1:
+            return (self.alpha / h**3) * (-3.0) * t**2  # f'(q)/q = -3 (1-q/2)^2
+        return (self.alpha / h ** (self.dim + 2)) * (-5.0) * t**3  # f'(q)/q = -5 (1-q/2)^3
+
+
+KERNELS = {"cubic_spline": CubicSpline, "wendland_c2": WendlandC2}
+
+
+def make_kernel(name: str, dim: int):
+    """Kernel by name ('cubic_spline' or 'wendland_c2') for dimension ``dim``."""
+    if name not in KERNELS:
+        raise ValueError(f"unknown kernel {name!r}; choose one of {sorted(KERNELS)}")
+    if dim not in (1, 2, 3):
+        raise ValueError(f"dimension must be 1, 2 or 3, got {dim}")
+    return KERNELS[name](dim)

@@ -1,0 +1,105 @@
+"""The report's 2D dam break (Colagrossi & Landrini 2003 / Buchner 2002 geometry).
+
+Tank 5.366 H long (open top, walls 3 H high), water column 2 H long x H high at the left wall,
+H = 1 m, rho0 = 1000 kg/m^3, g = 9.81 m/s^2, Tait EOS (gamma = 7, c0 = 50 m/s), inviscid with
+artificial viscosity and density diffusion, dummy-particle walls. No energy equation.
+The fluid starts at rest in hydrostatic equilibrium, p = rho0 g (H - y).
+
+Diagnostics: ``front_x`` = largest x of a fluid particle (m); ``p_wall_P1`` = pressure on the
+right wall at probe P1, y = 0.267 H (Buchner's sensor), defined as the mean of the SPH
+(Shepard) interpolation of the fluid pressure at 5 points on the wall face x = L_tank spread
+over y = 0.267 H +- 0.025 H (Pa).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ..config import ConfigError
+from ..domain import Domain
+from ..eos import Tait
+from ..geometry import lattice, tank_walls
+from ..probes import segment_average
+from ..state import FLUID
+from ..terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
+from ..walls import AdamiWalls
+from . import Scene, check_no_overlap, make_state, register
+
+P1_HEIGHT = 0.267  # probe P1 height / H (Buchner 2002: 0.16 m for H = 0.6 m)
+P1_HALF_SEGMENT = 0.025  # half height of the averaging segment / H
+
+
+@dataclass
+class DamBreakConfig:
+    name: str = "dam_break"
+    H_over_dx: float = 40.0  # resolution: column height / particle spacing
+    t_end: float = 0.7  # s
+    H: float = 1.0  # water column height (m)
+    column_length: float = 2.0  # m
+    tank_length: float = 5.366  # m
+    tank_height: float = 3.0  # m (open top)
+    rho0: float = 1000.0  # kg/m^3
+    c0: float = 50.0  # m/s
+    gamma: float = 7.0
+    g: float = 9.81  # m/s^2
+    alpha: float = 0.02  # artificial viscosity
+    delta: float = 0.1  # density diffusion
+    wall_layers: int = 3
+    frame_dt: float = 0.01  # s
+
+    @staticmethod
+    def validate(c) -> None:
+        if not c.H_over_dx > 0 or not math.isfinite(c.H_over_dx):
+            raise ConfigError(f"scene.H_over_dx must be a positive number, got {c.H_over_dx}")
+        if c.H_over_dx < 4:
+            raise ConfigError(f"scene.H_over_dx={c.H_over_dx} gives fewer than 4 particles over the column height")
+        if c.H_over_dx > 4000:
+            raise ConfigError(f"scene.H_over_dx={c.H_over_dx} is absurdly fine (over 4000 across H)")
+        for k in ("H", "column_length", "tank_length", "tank_height", "rho0", "c0", "gamma", "frame_dt"):
+            if not getattr(c, k) > 0:
+                raise ConfigError(f"scene.{k} must be positive, got {getattr(c, k)}")
+        if c.column_length > c.tank_length or c.H > c.tank_height:
+            raise ConfigError("the water column does not fit in the tank (fluid and wall would overlap)")
+        if c.wall_layers < 1:
+            raise ConfigError("scene.wall_layers must be at least 1")
+
+
+@register("dam_break", DamBreakConfig)
+def build(c: DamBreakConfig, solver) -> Scene:
+    dx = c.H / c.H_over_dx
+    h = solver.h_over_dx * dx
+    layers = max(c.wall_layers, int(math.ceil(2.0 * h / dx)))  # full kernel support inside the wall
+    eos = Tait(rho0=c.rho0, c0=c.c0, gamma=c.gamma)
+    fluid = lattice((0.0, 0.0), (c.column_length, c.H), dx)
+    walls = tank_walls((0.0, 0.0), (c.tank_length, c.tank_height), dx, layers=layers, open_top=True)
+    check_no_overlap(fluid, walls, dx)
+    p_hydro = c.rho0 * c.g * (c.H - fluid[:, 1])
+    state = make_state(fluid, eos.density(p_hydro), eos, dx, walls, rho0=c.rho0)
+    g = (0.0, -c.g)
+    terms = (
+        Continuity(),
+        PressureGradient(),
+        ArtificialViscosity(alpha=c.alpha),
+        DensityDiffusion(delta=c.delta, c0=c.c0, rho0=c.rho0, gravity=g),
+        Gravity(g),
+    )
+    pad = (layers + 2) * dx
+    domain = Domain((-pad, -pad), (c.tank_length + pad, c.tank_height + pad))
+    L, H = c.tank_length, c.H
+
+    def diagnostics(s, t, kernel, h):
+        fluid_x = s.pos[s.ptype == FLUID, 0]
+        y0, y1 = (P1_HEIGHT - P1_HALF_SEGMENT) * H, (P1_HEIGHT + P1_HALF_SEGMENT) * H
+        return {"front_x": float(fluid_x.max()),
+                "p_wall_P1": segment_average(s, s.p, (L, y0), (L, y1), kernel, h)}
+
+    def plots(outdir, scene):
+        from ..plots import dam_break_plots
+
+        dam_break_plots(outdir, c)
+
+    return Scene(name="dam_break", dim=2, dx=dx, domain=domain, state=state, eos=eos, terms=terms,
+                 boundary=AdamiWalls(eos=eos, gravity=g), t_end=c.t_end, frame_dt=c.frame_dt, rho0=c.rho0,
+                 diagnostics=diagnostics, plots=plots, meta={"H": H, "g": c.g})

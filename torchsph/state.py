@@ -1,0 +1,83 @@
+"""Particle state and rates: plain dataclasses of tensors (SI units).
+
+ParticleState fields (N particles, dim d):
+  pos (N, d) m, vel (N, d) m/s, rho (N,) kg/m^3, p (N,) Pa, cs (N,) m/s sound speed,
+  m (N,) kg, e (N,) J/kg specific internal energy or None when the scene has no energy equation,
+  ptype (N,) int8 (FLUID 0, SOLID_WALL 1, LagrangeBench numbering), pid (N,) int64 original index.
+Rates: drho_dt (N,), dv_dt (N, d), de_dt (N,) or None.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import torch
+
+FLUID = 0
+SOLID_WALL = 1
+MOVING_WALL = 2
+RIGID_BODY = 3
+PAD = -1
+
+EVOLVED = ("pos", "vel", "rho", "e")  # the fields a time integrator advances
+
+
+@dataclass(frozen=True)
+class ParticleState:
+    pos: torch.Tensor
+    vel: torch.Tensor
+    rho: torch.Tensor
+    p: torch.Tensor
+    cs: torch.Tensor
+    m: torch.Tensor
+    ptype: torch.Tensor
+    pid: torch.Tensor
+    e: torch.Tensor | None = None
+
+    @property
+    def n(self) -> int:
+        return self.pos.shape[0]
+
+    @property
+    def dim(self) -> int:
+        return self.pos.shape[1]
+
+    def replace(self, **changes) -> "ParticleState":
+        return replace(self, **changes)
+
+    def permute(self, order: torch.Tensor) -> "ParticleState":
+        """Every per-particle field reordered: new[i] = old[order[i]]."""
+        return ParticleState(**{f.name: (None if getattr(self, f.name) is None else getattr(self, f.name)[order])
+                                for f in fields(self)})
+
+    def to(self, device=None, dtype=None) -> "ParticleState":
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v is None:
+                out[f.name] = None
+            elif v.is_floating_point():
+                out[f.name] = v.to(device=device, dtype=dtype)
+            else:
+                out[f.name] = v.to(device=device)
+        return ParticleState(**out)
+
+    def in_original_order(self) -> "ParticleState":
+        """The state with particles back in their original numbering (for output)."""
+        return self.permute(torch.argsort(self.pid))
+
+
+@dataclass(frozen=True)
+class Rates:
+    drho_dt: torch.Tensor
+    dv_dt: torch.Tensor
+    de_dt: torch.Tensor | None = None
+
+    def __add__(self, other: "Rates") -> "Rates":
+        def add(a, b):
+            if a is None:
+                return b
+            if b is None:
+                return a
+            return a + b
+
+        return Rates(add(self.drho_dt, other.drho_dt), add(self.dv_dt, other.dv_dt), add(self.de_dt, other.de_dt))
