@@ -1,47 +1,129 @@
 """Command line: ``python -m torchsph scene=dam_break [key=value ...]`` (a Hydra app; ``-m`` sweeps).
 
-Errors in the config or the input print one line and exit with status 2; a blow-up during the
-run prints one line and exits with status 3. ``run.traceback=true`` shows the full trace.
+Every error prints one line on stderr, never a traceback (``run.traceback=true`` shows the full
+trace). Exit status: 2 for bad input (config, override, checkpoint, output folder), 3 for a
+blow-up during the run (the last good state is saved as ``last_good.pt``), 1 for an internal
+error, 130 when interrupted. See docs/robustness.md.
 """
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+
+EXIT_INPUT, EXIT_BLOWUP, EXIT_INTERNAL, EXIT_INTERRUPTED = 2, 3, 1, 130
+
+
+def one_line(err: BaseException) -> str:
+    """A one-line message for an exception (and its cause, for Hydra / OmegaConf errors)."""
+    try:
+        from hydra.errors import MissingConfigException
+    except ImportError:  # pragma: no cover
+        MissingConfigException = ()
+    text = str(err).strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    skip = ("full_key:", "object_type=", "reference_type=", "Set the environment variable", "Config search path",
+            "provider=", "Available options")
+    lines = [ln for ln in lines if not ln.startswith(skip)]
+    if MissingConfigException and isinstance(err, MissingConfigException):
+        head = lines[0] if lines else "missing config"
+        if head.startswith("In '") and "': " in head:
+            head = head.split("': ", 1)[1]
+        opts = [o for o in (err.options or []) if not o.startswith("base_")]
+        return head + (f"; choose one of {', '.join(opts)}" if opts else "")
+    msg = "; ".join(lines[:2]) if lines else type(err).__name__
+    cause = err.__cause__
+    if cause is not None and str(cause).strip():
+        first = str(cause).strip().splitlines()[0].strip()
+        if first and first not in msg:
+            msg += f": {first}"
+    return msg
+
+
+def _traceback_requested(argv) -> bool:
+    return any(a.replace(" ", "").lower() in ("run.traceback=true", "run.traceback=1", "run.traceback=yes",
+                                               "+run.traceback=true") for a in argv)
+
+
+def _classify(err: BaseException) -> int:
+    from omegaconf.errors import OmegaConfBaseException
+
+    from .config import ConfigError
+    from .runner import SimulationError
+
+    if isinstance(err, SimulationError):
+        return EXIT_BLOWUP
+    if isinstance(err, (ConfigError, ValueError, OSError, KeyError, OmegaConfBaseException)):
+        return EXIT_INPUT
+    try:
+        from hydra.errors import HydraException
+
+        if isinstance(err, HydraException):
+            return EXIT_INPUT
+    except ImportError:  # pragma: no cover
+        pass
+    return EXIT_INTERNAL
+
+
+def report(err: BaseException) -> int:
+    """Print one line for ``err`` on stderr; the exit status."""
+    code = _classify(err)
+    if code == EXIT_BLOWUP:
+        print(f"torchsph: {one_line(err)}", file=sys.stderr)
+    elif code == EXIT_INPUT:
+        print(f"torchsph: error: {one_line(err)}", file=sys.stderr)
+    else:
+        print(f"torchsph: internal error: {type(err).__name__}: {one_line(err)} "
+              f"(run.traceback=true shows the full trace)", file=sys.stderr)
+    return code
 
 
 def _app(cfg) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     from .app import run
-    from .config import ConfigError
-    from .runner import SimulationError
 
     outdir = cfg.output.dir or HydraConfig.get().runtime.output_dir
     try:
         res = run(cfg, outdir)
-    except (ConfigError, ValueError, FileNotFoundError) as err:
+    except KeyboardInterrupt:
         if cfg.run.traceback:
             raise
-        print(f"torchsph: error: {err}", file=sys.stderr)
-        sys.exit(2)
-    except SimulationError as err:
+        print("torchsph: interrupted; resume with run.resume=true (from the last checkpoint, if any)", file=sys.stderr)
+        sys.exit(EXIT_INTERRUPTED)
+    except Exception as err:
         if cfg.run.traceback:
             raise
-        print(f"torchsph: {err}", file=sys.stderr)
-        sys.exit(3)
+        sys.exit(report(err))
     print(f"torchsph: {res.fluid_particles} fluid / {res.particles} particles, {res.steps} steps, "
           f"{res.frames} frames in {res.wall_s:.1f} s -> {res.outdir}")
 
 
 def main() -> None:
-    import hydra
+    full = _traceback_requested(sys.argv[1:])
+    if not full and os.environ.get("HYDRA_FULL_ERROR") != "1":
+        # let Hydra's own errors (unknown scene, bad override) reach us instead of its multi-line report
+        os.environ["HYDRA_FULL_ERROR"] = "1"
+    else:
+        full = True
+    try:
+        import hydra
 
-    from .config import register_configs
+        from .config import register_configs
 
-    register_configs()
-    hydra.main(config_path=str(CONF_DIR), config_name="config", version_base=None)(_app)()
+        register_configs()
+        hydra.main(config_path=str(CONF_DIR), config_name="config", version_base=None)(_app)()
+    except KeyboardInterrupt:
+        if full:
+            raise
+        print("torchsph: interrupted", file=sys.stderr)
+        sys.exit(EXIT_INTERRUPTED)
+    except Exception as err:
+        if full:
+            raise
+        sys.exit(report(err))
 
 
 if __name__ == "__main__":

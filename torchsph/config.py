@@ -41,8 +41,9 @@ class OutputConfig:
 
 @dataclass
 class RunConfig:
-    checkpoint_every: Optional[float] = None  # simulated seconds between checkpoints; None: off
-    resume: Any = False  # false | true (latest checkpoint in output.dir) | path to a checkpoint
+    checkpoint_every: Optional[float] = None  # simulated seconds between checkpoints (at frames); None: off
+    checkpoint_every_steps: Optional[int] = None  # or: time steps between checkpoints (at frames); None: off
+    resume: Any = False  # false | true (latest checkpoint in output.dir) | auto (true if one exists) | path
     sync_every: int = 0  # max steps between host checks; 0: once per frame
     max_steps: Optional[int] = None  # stop after this many steps (None: run to t_end)
     density_bounds: tuple[float, float] = (0.5, 2.0)  # allowed rho/rho0 for fluid particles
@@ -126,4 +127,13 @@ def validate(cfg) -> None:
         raise ConfigError(f"run.density_bounds must satisfy 0 < lo < 1 < hi, got {list(cfg.run.density_bounds)}")
     if cfg.run.checkpoint_every is not None and not cfg.run.checkpoint_every > 0:
         raise ConfigError(f"run.checkpoint_every must be positive, got {cfg.run.checkpoint_every}")
+    every_n = getattr(cfg.run, "checkpoint_every_steps", None)
+    if every_n is not None and not every_n >= 1:
+        raise ConfigError(f"run.checkpoint_every_steps must be at least 1, got {every_n}")
+    if cfg.run.sync_every < 0:
+        raise ConfigError(f"run.sync_every must be >= 0 (0: once per frame), got {cfg.run.sync_every}")
+    if cfg.run.max_steps is not None and not cfg.run.max_steps >= 1:
+        raise ConfigError(f"run.max_steps must be at least 1 (or null), got {cfg.run.max_steps}")
+    if not isinstance(cfg.run.resume, (bool, str)) or (isinstance(cfg.run.resume, str) and not cfg.run.resume.strip()):
+        raise ConfigError(f"run.resume must be false, true, auto or a checkpoint path, got {cfg.run.resume!r}")
     SCENES[cfg.scene.name][0].validate(cfg.scene)

@@ -9,12 +9,16 @@ trajectory.h5
   /00000/time           (frames,)        float64          s
   /00000/particle_type  (N,)             int32            FLUID 0, SOLID_WALL 1
   attributes (file):     dx, h, dim, scene, config (YAML), version, git_commit
-Frames are appended and flushed one at a time, so a run stopped mid-way leaves every complete
-frame readable; the frame count is attribute ``num_frames`` (written after each frame's data).
+While a run writes, the datasets are preallocated (contiguous) to the planned number of frames
+and attribute ``num_frames`` counts the complete ones (bumped after each frame's data is on disk);
+a run killed mid-way leaves every complete frame readable (see TrajectoryWriter). At the end of a
+run (or a stop) the file is rewritten to exactly ``num_frames`` frames, chunked and gzip-compressed.
+CSV rows are appended with one write each; a torn last row (a kill mid-write) is skipped on read.
 """
 from __future__ import annotations
 
 import csv
+import io
 import os
 import subprocess
 from pathlib import Path
@@ -52,68 +56,174 @@ def atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def fsync_path(path: Path) -> None:
+    """fsync a file (and its folder, so that a rename is durable too)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    try:
+        dfd = os.open(Path(path).parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dfd)
+    except OSError:
+        pass
+    finally:
+        os.close(dfd)
+
+
+class TrajectoryError(ValueError):
+    """A trajectory file that cannot be continued (one line for the user)."""
+
+
 class TrajectoryWriter:
-    """Appends frames to trajectory.h5 (opened and closed around every frame, so the file is
-    consistent between frames) and keeps trajectory.xdmf in step with it."""
+    """Appends frames to trajectory.h5 and keeps trajectory.xdmf in step with it.
+
+    Crash safety (a SIGKILL at any moment leaves every complete frame readable): while the run
+    goes, the datasets are *contiguous and preallocated* to ``capacity`` frames, so writing frame k
+    only writes the bytes of frame k into space reserved at creation; no chunk index, dataspace or
+    free-space metadata ever changes. The file is opened and closed around each frame; the frame
+    count (attribute ``num_frames``, modified in place) is bumped in a second open/close after the
+    frame's data is on disk. Readers use ``num_frames`` (``read_trajectory`` does). Every step that
+    does change the layout (creation, continuing a file on resume, and ``finalize`` which shrinks the
+    datasets to exactly ``num_frames`` frames, chunked and gzip-compressed) writes a new file under a
+    temporary name, fsyncs it and renames it over the old one.
+    """
 
     FIELDS = (("position", True), ("velocity", True), ("density", False), ("pressure", False))
 
-    def __init__(self, path: Path, particle_type: np.ndarray, dim: int, attrs: dict, resume: bool = False):
+    def __init__(self, path: Path, particle_type: np.ndarray, dim: int, attrs: dict, capacity: int = 1,
+                 keep_frames: int | None = None, source: Path | None = None):
+        """New file (``keep_frames`` None), or continue ``source`` (default ``path``) keeping its first
+        ``keep_frames`` frames (resume)."""
         self.path = Path(path)
         self.n = int(particle_type.shape[0])
         self.dim = dim
-        if resume and self.path.exists():
-            with h5py.File(self.path, "r") as f:
-                self.frames = int(f.attrs.get("num_frames", 0))
-            return
-        with h5py.File(self.path, "w") as f:
-            for k, v in attrs.items():
-                f.attrs[k] = v
-            f.attrs["num_frames"] = 0
-            g = f.create_group(GROUP)
-            g.create_dataset("particle_type", data=particle_type.astype(np.int32))
-            for name, vec in self.FIELDS:
-                shape = (0, self.n, dim) if vec else (0, self.n)
-                g.create_dataset(name, shape=shape, maxshape=(None,) + shape[1:], dtype="f4",
-                                 chunks=(1,) + shape[1:], compression="gzip", compression_opts=1)
-            g.create_dataset("time", shape=(0,), maxshape=(None,), dtype="f8", chunks=(1024,))
+        self.attrs = dict(attrs)
+        self.particle_type = particle_type.astype(np.int32)
+        self.capacity = max(int(capacity), 1, keep_frames or 0)
         self.frames = 0
+        if keep_frames is None:
+            self._rebuild(None, 0, self.capacity, compact=False)
+        else:
+            self._rebuild(Path(source or path), keep_frames, self.capacity, compact=False)
+        self.write_xdmf()
 
+    # -- layout changes: always a new file, fsync, rename -----------------------------------
+    def _rebuild(self, source: Path | None, frames: int, capacity: int, compact: bool) -> None:
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        src = None
+        if source is not None:
+            try:
+                src = h5py.File(source, "r")
+                have = int(src.attrs.get("num_frames", src[GROUP]["time"].shape[0]))
+                sg = src[GROUP]
+                if sg["position"].shape[1:] != (self.n, self.dim):
+                    raise TrajectoryError(f"{source} holds {sg['position'].shape[1]} particles in "
+                                          f"{sg['position'].shape[2]}D, this run has {self.n} in {self.dim}D")
+            except TrajectoryError:
+                if src is not None:
+                    src.close()
+                raise
+            except (OSError, KeyError, IndexError, ValueError) as err:
+                if src is not None:
+                    src.close()
+                raise TrajectoryError(f"cannot continue {source}: not a readable torchsph trajectory ({err})") from err
+            if have < frames:
+                src.close()
+                raise TrajectoryError(f"{source} holds {have} frame(s), fewer than the {frames} of the checkpoint")
+        try:
+            with h5py.File(tmp, "w") as f:
+                for k, v in self.attrs.items():
+                    f.attrs[k] = v
+                f.attrs["num_frames"] = np.int64(frames)
+                g = f.create_group(GROUP)
+                g.create_dataset("particle_type", data=self.particle_type)
+                rows = frames if compact else capacity
+                for name, vec in self.FIELDS:
+                    shape = (rows, self.n, self.dim) if vec else (rows, self.n)
+                    if compact:
+                        g.create_dataset(name, shape=shape, dtype="f4", chunks=(1,) + shape[1:] if rows else None,
+                                         compression="gzip" if rows else None, compression_opts=1 if rows else None)
+                    else:
+                        self._contiguous(g, name, shape, "f4")
+                if compact:
+                    g.create_dataset("time", shape=(rows,), dtype="f8")
+                else:
+                    self._contiguous(g, "time", (rows,), "f8")
+                if src is not None:
+                    sg = src[GROUP]
+                    for k in range(frames):
+                        for name, _ in self.FIELDS:
+                            g[name][k] = sg[name][k]
+                    if frames:
+                        g["time"][:frames] = sg["time"][:frames]
+        finally:
+            if src is not None:
+                src.close()
+        fsync_path(tmp)
+        os.replace(tmp, self.path)
+        fsync_path(self.path)
+        self.frames = frames
+        self.capacity = rows
+
+    @staticmethod
+    def _contiguous(g, name, shape, dtype):
+        """A contiguous dataset with all its space allocated now and never written as fill."""
+        tid = h5py.h5t.py_create(np.dtype(dtype))
+        space = h5py.h5s.create_simple(shape)
+        dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+        dcpl.set_layout(h5py.h5d.CONTIGUOUS)
+        dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
+        dcpl.set_fill_time(h5py.h5d.FILL_TIME_NEVER)
+        h5py.h5d.create(g.id, name.encode(), tid, space, dcpl=dcpl)
+
+    # -- frames ------------------------------------------------------------------------------
     def append(self, t: float, pos: np.ndarray, vel: np.ndarray, rho: np.ndarray, p: np.ndarray) -> None:
+        k = self.frames
+        if k >= self.capacity:  # more frames than planned (rare): a larger copy first
+            self._rebuild(self.path, k, max(2 * self.capacity, k + 1), compact=False)
         data = {"position": pos, "velocity": vel, "density": rho, "pressure": p}
-        with h5py.File(self.path, "a") as f:
+        with h5py.File(self.path, "r+") as f:  # 1: the frame's bytes, in reserved space
             g = f[GROUP]
-            k = self.frames
-            # drop frames beyond the recorded count (left by a run killed mid-frame, or a resume)
             for name, _ in self.FIELDS:
-                ds = g[name]
-                ds.resize(k + 1, axis=0)
-                ds[k] = data[name].astype(np.float32)
-            g["time"].resize(k + 1, axis=0)
+                g[name][k] = np.asarray(data[name], dtype=np.float32)
             g["time"][k] = t
-            f.attrs["num_frames"] = k + 1
+        with h5py.File(self.path, "r+") as f:  # 2: then the count, modified in place
+            f.attrs.modify("num_frames", np.int64(k + 1))
         self.frames = k + 1
         self.write_xdmf()
 
     def truncate(self, frames: int) -> None:
-        """Keep only the first ``frames`` frames (used on resume)."""
-        with h5py.File(self.path, "a") as f:
-            g = f[GROUP]
-            for name, _ in self.FIELDS:
-                g[name].resize(frames, axis=0)
-            g["time"].resize(frames, axis=0)
-            f.attrs["num_frames"] = frames
-        self.frames = frames
+        """Keep only the first ``frames`` frames."""
+        self._rebuild(self.path, frames, self.capacity, compact=False)
         self.write_xdmf()
 
+    def finalize(self) -> None:
+        """Shrink the file to exactly ``num_frames`` frames (chunked, gzip), via copy and rename."""
+        if self.capacity != self.frames:
+            self._rebuild(self.path, self.frames, self.frames, compact=True)
+            self.write_xdmf()
+
     def write_xdmf(self) -> None:
+        with h5py.File(self.path, "r") as f:
+            times = f[GROUP]["time"][: self.frames]
+        write_xdmf(self.path, times, self.n, self.dim, rows=self.capacity)
+
+
+def write_xdmf(self) -> None:
         with h5py.File(self.path, "r") as f:
             times = f[GROUP]["time"][: self.frames]
         write_xdmf(self.path, times, self.n, self.dim)
 
 
-def write_xdmf(h5path: Path, times, n: int, dim: int) -> None:
-    """XDMF 3 temporal collection pointing into trajectory.h5 (ParaView: open the .xdmf)."""
+def write_xdmf(h5path: Path, times, n: int, dim: int, rows: int | None = None) -> None:
+    """XDMF 3 temporal collection pointing into trajectory.h5 (ParaView: open the .xdmf);
+    ``rows``: the datasets' length in frames (>= len(times) while a run writes)."""
+    rows = len(times) if rows is None else rows
     h5name = Path(h5path).name
     geom = "XY" if dim == 2 else "XYZ"
     steps = []
@@ -123,7 +233,7 @@ def write_xdmf(h5path: Path, times, n: int, dim: int) -> None:
             start = f"{k} 0 0" if comps > 1 else f"{k} 0"
             stride = "1 1 1" if comps > 1 else "1 1"
             count = f"1 {n} {comps}" if comps > 1 else f"1 {n}"
-            full = f"{len(times)} {n} {comps}" if comps > 1 else f"{len(times)} {n}"
+            full = f"{rows} {n} {comps}" if comps > 1 else f"{rows} {n}"
             return (f'<DataItem ItemType="HyperSlab" Dimensions="{dims}" Type="HyperSlab">'
                     f'<DataItem Dimensions="3 {3 if comps > 1 else 2}" Format="XML">{start} {stride} {count}</DataItem>'
                     f'<DataItem Dimensions="{full}" NumberType="Float" Precision="4" Format="HDF">'
@@ -144,15 +254,23 @@ def write_xdmf(h5path: Path, times, n: int, dim: int) -> None:
 
 
 class CSVWriter:
-    """Appends rows to a CSV file (flushed per row); a header is written once."""
+    """Appends rows to a CSV file, each row one ``write`` to a file opened for appending; a header
+    is written once. On resume the existing rows are kept (the first ``keep_rows`` of them, and /
+    or those for which ``keep(row)`` is true), rewritten under a temporary name and renamed."""
 
-    def __init__(self, path: Path, columns: list[str], resume: bool = False, keep_rows: int | None = None):
+    def __init__(self, path: Path, columns: list[str], resume: bool = False, keep_rows: int | None = None,
+                 keep=None, source: Path | None = None):
         self.path = Path(path)
         self.columns = list(columns)
-        if resume and self.path.exists():
-            rows = read_csv_rows(self.path)
+        if resume:
+            src = Path(source or path)
+            rows = read_csv_rows(src) if src.exists() else []
             if keep_rows is not None:
+                if len(rows) < keep_rows:
+                    raise TrajectoryError(f"{src} holds {len(rows)} row(s), fewer than the {keep_rows} of the checkpoint")
                 rows = rows[:keep_rows]
+            if keep is not None:
+                rows = [r for r in rows if keep(r)]
             self._rewrite(rows)
         else:
             self._rewrite([])
@@ -163,12 +281,19 @@ class CSVWriter:
             w = csv.writer(f)
             w.writerow(self.columns)
             for r in rows:
-                w.writerow([r[c] for c in self.columns])
+                w.writerow([r.get(c, "") for c in self.columns])
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, self.path)
 
     def append(self, row: dict) -> None:
-        with open(self.path, "a", newline="") as f:
-            csv.writer(f).writerow([_fmt(row[c]) for c in self.columns])
+        buf = io.StringIO()
+        csv.writer(buf).writerow([_fmt(row[c]) for c in self.columns])
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
+        try:
+            os.write(fd, buf.getvalue().encode())
+        finally:
+            os.close(fd)
 
 
 def _fmt(v):
@@ -176,8 +301,13 @@ def _fmt(v):
 
 
 def read_csv_rows(path: Path) -> list[dict]:
+    """The complete rows of a CSV (a torn last row, left by a kill mid-write, is dropped)."""
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        text = f.read()
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    rows = list(csv.DictReader(text.splitlines()))
+    return [r for r in rows if None not in r and None not in r.values()]
 
 
 def read_table(path: Path) -> dict[str, np.ndarray]:

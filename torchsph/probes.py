@@ -32,3 +32,25 @@ def segment_average(s: ParticleState, field: torch.Tensor, start, end, kernel, h
     b = torch.tensor(end, dtype=s.pos.dtype, device=s.pos.device)
     lam = torch.linspace(0.0, 1.0, n, dtype=s.pos.dtype, device=s.pos.device)[:, None]
     return float(interpolate(s, field, a + lam * (b - a), kernel, h).mean())
+
+
+class ProbeRecorder:
+    """Pressure at fixed points written to a CSV (columns ``time`` then the probe names, Pa),
+    sampled whenever ``sample(s, t)`` is called with a time later than the last row (samples of
+    a chunk that is redone after a neighbour-list regrowth are not written twice)."""
+
+    def __init__(self, path, probes, kernel, h: float):
+        from .io import CSVWriter
+
+        self.names = [name for name, _ in probes]
+        self.points = torch.tensor([list(pt) for _, pt in probes], dtype=torch.float64)
+        self.kernel, self.h = kernel, h
+        self.writer = CSVWriter(path, ["time"] + self.names)
+        self.last_t = -float("inf")
+
+    def sample(self, s: ParticleState, t: float) -> None:
+        if t <= self.last_t:
+            return
+        vals = interpolate(s, s.p, self.points.to(s.pos.device, s.pos.dtype), self.kernel, self.h).double().cpu().tolist()
+        self.writer.append({"time": float(t), **dict(zip(self.names, vals))})
+        self.last_t = t

@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import math
 import time as _time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
 from .integrators import make_integrator
 from .kernels import make_kernel
-from .neighbors import NeighborSearch
+from .neighbors import NeighborList, NeighborSearch
 from .state import FLUID, ParticleState
 from .terms import make_pairs
 
@@ -60,8 +60,206 @@ def resolve_backend(name: str, device: torch.device) -> str:
     return name
 
 
+def resolve_compile(value, device: torch.device) -> bool:
+    """solver.compile: true/false, or "auto" (on for CUDA devices, off on CPUs: there the C++
+    backend's compile time (tens of seconds) only pays off for long runs)."""
+    if value in (None, "auto"):
+        return device.type == "cuda"
+    if isinstance(value, str):
+        if value.lower() in ("true", "on", "1"):
+            return True
+        if value.lower() in ("false", "off", "0", "none"):
+            return False
+        raise ValueError(f"solver.compile must be true, false or auto, got {value!r}")
+    return bool(value)
+
+
+def resolve_cuda_graphs(value, device: torch.device, compiled: bool) -> bool:
+    """solver.cuda_graphs: true/false or None/"auto" (on for CUDA devices when compiled). Asking for
+    graphs where they cannot run raises; nothing falls back silently."""
+    if value in (None, "auto"):
+        return device.type == "cuda" and compiled
+    on = value if isinstance(value, bool) else str(value).lower() in ("true", "on", "1")
+    if on and device.type != "cuda":
+        raise ValueError("solver.cuda_graphs=true needs device=cuda")
+    if on and not compiled:
+        raise ValueError("solver.cuda_graphs=true needs solver.compile=true (eager terms build constant "
+                         "tensors from the host, which a CUDA graph capture forbids)")
+    return on
+
+
+class _Graphs:
+    """CUDA-graph execution of Solver.step on static buffers (one set per particle count and
+    neighbour capacity).
+
+    Static buffers: F (N, nf) packs pos, vel, rho, p, cs, m[, e]; ptype, pid, idx (N, K), ref (N, d);
+    Cf = [t, dt, amax] float64, Ci = [step, flags, bad_step] int64, t_stop. Graph ``core`` advances
+    the buffers by one step in place; graph ``rebuild`` (captured only for the capturable "cuda"
+    neighbour backend, run eagerly otherwise) wraps, rebuilds the list and reorders the buffers.
+    Every step returns *copies* (one clone of F and of the carry; the list, ptype, pid and ref
+    also on rebuild steps), so what the Runner keeps (its redo snapshot) is never overwritten.
+    Inputs that are the objects this class returned last are not copied back in.
+    """
+
+    def __init__(self, sol: "Solver", s: ParticleState, nbrs):
+        self.sol = sol
+        dev, dt = s.pos.device, s.pos.dtype
+        N, d = s.pos.shape
+        self.N, self.d, self.K, self.S = N, d, nbrs.max_neighbors, nbrs.cell_capacity
+        self.has_e = s.e is not None
+        nf = 2 * d + 4 + int(self.has_e)
+        self.F = torch.zeros((N, nf), dtype=dt, device=dev)
+        self.ptype = torch.zeros(N, dtype=s.ptype.dtype, device=dev)
+        self.pid = torch.zeros(N, dtype=torch.int64, device=dev)
+        self.idx = torch.zeros((N, self.K), dtype=torch.int64, device=dev)
+        self.count = torch.zeros(N, dtype=torch.int64, device=dev)
+        self.overflow = torch.zeros((), dtype=torch.bool, device=dev)
+        self.order = torch.zeros(N, dtype=torch.int64, device=dev)
+        self.ref = torch.zeros((N, d), dtype=dt, device=dev)
+        self.Cf = torch.zeros(3, dtype=torch.float64, device=dev)
+        self.Ci = torch.zeros(3, dtype=torch.int64, device=dev)
+        self.t_stop = torch.zeros((), dtype=torch.float64, device=dev)
+        self.last = {}
+        self.pool = torch.cuda.graph_pool_handle()
+        self.g_core = None
+        self.g_rebuild = None
+
+    def matches(self, s, nbrs) -> bool:
+        return (s.pos.shape == (self.N, self.d) and nbrs.max_neighbors == self.K and nbrs.cell_capacity == self.S
+                and (s.e is not None) == self.has_e and s.pos.dtype == self.F.dtype)
+
+    # -- views of the packed state ------------------------------------------------------------
+    def state_of(self, F, ptype, pid) -> ParticleState:
+        d = self.d
+        return ParticleState(pos=F[:, 0:d], vel=F[:, d:2 * d], rho=F[:, 2 * d], p=F[:, 2 * d + 1],
+                             cs=F[:, 2 * d + 2], m=F[:, 2 * d + 3], ptype=ptype, pid=pid,
+                             e=F[:, 2 * d + 4] if self.has_e else None)
+
+    def _store_state(self, s: ParticleState) -> None:
+        cols = [s.pos, s.vel, s.rho[:, None], s.p[:, None], s.cs[:, None], s.m[:, None]]
+        if self.has_e:
+            cols.append(s.e[:, None])
+        self.F.copy_(torch.cat(cols, 1))
+
+    # -- in / out -------------------------------------------------------------------------------
+    def load(self, s, nbrs, ref_pos, carry, t_stop) -> None:
+        L = self.last
+        if not (s.pos is L.get("pos") and s.vel is L.get("vel") and s.rho is L.get("rho") and s.p is L.get("p")
+                and s.cs is L.get("cs") and s.m is L.get("m") and s.e is L.get("e")):
+            self._store_state(s)
+        for name, buf in (("ptype", self.ptype), ("pid", self.pid)):
+            if getattr(s, name) is not L.get(name):
+                buf.copy_(getattr(s, name))
+        if nbrs.idx is not L.get("idx"):
+            self.idx.copy_(nbrs.idx)
+            self.count.copy_(nbrs.count)
+            self.overflow.copy_(nbrs.overflow)
+            self.order.copy_(nbrs.order)
+        if ref_pos is not L.get("ref"):
+            self.ref.copy_(ref_pos)
+        if not (carry.t is L.get("t") and carry.dt is L.get("dt") and carry.amax is L.get("amax")):
+            self.Cf.copy_(torch.stack([carry.t.double(), carry.dt.double(), carry.amax.double()]))
+        if not (carry.step is L.get("step") and carry.flags is L.get("flags") and carry.bad_step is L.get("bad_step")):
+            self.Ci.copy_(torch.stack([carry.step, carry.flags, carry.bad_step]).to(torch.int64))
+        if t_stop is not L.get("t_stop"):
+            self.t_stop.copy_(t_stop)
+            L["t_stop"] = t_stop
+
+    def outputs(self, rebuilt: bool):
+        L = self.last
+        F = self.F.clone()
+        s_views = self.state_of(F, None, None)
+        if rebuilt or "ptype" not in L:
+            L["ptype"], L["pid"] = self.ptype.clone(), self.pid.clone()
+            L["ref"] = self.ref.clone()
+            L["nbrs"] = NeighborList(self.idx.clone(), self.count.clone(), self.overflow.clone(), self.order.clone(),
+                                     self.K, self.S)
+            L["idx"] = L["nbrs"].idx
+        s = s_views.replace(ptype=L["ptype"], pid=L["pid"])
+        for name in ("pos", "vel", "rho", "p", "cs", "m", "e"):
+            L[name] = getattr(s, name)
+        Cf, Ci = self.Cf.clone(), self.Ci.clone()
+        carry = Carry(t=Cf[0], dt=Cf[1], step=Ci[0], flags=Ci[1], amax=Cf[2], bad_step=Ci[2])
+        L.update(t=carry.t, dt=carry.dt, amax=carry.amax, step=carry.step, flags=carry.flags, bad_step=carry.bad_step)
+        return s, L["nbrs"], L["ref"], carry
+
+    # -- the two step parts on the static buffers ----------------------------------------------
+    def _rebuild_body(self) -> None:
+        sol = self.sol
+        s = self.state_of(self.F, self.ptype, self.pid)
+        pos = sol._wrap(s.pos)
+        nb = sol.search.update(pos, NeighborList(None, None, None, None, self.K, self.S))
+        o = nb.order
+        F2 = torch.cat([pos, self.F[:, self.d:]], 1)
+        self.F.copy_(F2[o])
+        self.ptype.copy_(self.ptype[o])
+        self.pid.copy_(self.pid[o])
+        self.idx.copy_(nb.idx)
+        self.count.copy_(nb.count)
+        self.overflow.copy_(nb.overflow)
+        self.order.copy_(o)
+        self.ref.copy_(self.F[:, 0:self.d])
+        self.Ci[1:2].copy_(self.Ci[1:2] | torch.where(nb.overflow, OVERFLOW, 0))
+
+    def _core_body(self) -> None:
+        sol = self.sol
+        s = self.state_of(self.F, self.ptype, self.pid)
+        nbrs = NeighborList(self.idx, self.count, self.overflow, self.order, self.K, self.S)
+        carry = Carry(t=self.Cf[0], dt=self.Cf[1], step=self.Ci[0], flags=self.Ci[1], amax=self.Cf[2],
+                      bad_step=self.Ci[2])
+        s_new, c = sol._core(s, nbrs, self.ref, carry, self.t_stop)
+        cols = [s_new.pos, s_new.vel, s_new.rho[:, None], s_new.p[:, None], s_new.cs[:, None], s_new.m[:, None]]
+        if self.has_e:
+            cols.append(s_new.e[:, None])
+        Fn = torch.cat(cols, 1)
+        Cfn = torch.stack([c.t, c.dt, c.amax.double()])
+        Cin = torch.stack([c.step, c.flags, c.bad_step])
+        self.F.copy_(Fn)
+        self.Cf.copy_(Cfn)
+        self.Ci.copy_(Cin)
+
+    def _capture(self, body, warmup: int = 2):
+        saved = [b.clone() for b in (self.F, self.ptype, self.pid, self.idx, self.count, self.overflow, self.order,
+                                     self.ref, self.Cf, self.Ci)]
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(warmup):
+                body()
+        torch.cuda.current_stream().wait_stream(side)
+        g = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(g, pool=self.pool):
+            body()
+        for b, v in zip((self.F, self.ptype, self.pid, self.idx, self.count, self.overflow, self.order, self.ref,
+                         self.Cf, self.Ci), saved):
+            b.copy_(v)
+        return g
+
+    def step(self, s, nbrs, ref_pos, carry, t_stop, rebuild: bool):
+        self.load(s, nbrs, ref_pos, carry, t_stop)
+        if rebuild:
+            if self.sol.graph_rebuild:
+                if self.g_rebuild is None:
+                    self.g_rebuild = self._capture(self._rebuild_body)
+                self.g_rebuild.replay()
+            else:
+                self._rebuild_body()
+        if self.g_core is None:
+            self.g_core = self._capture(self._core_body)
+        self.g_core.replay()
+        return self.outputs(rebuild)
+
+
 class Solver:
-    """Right-hand side, integrator and time-step control of one scene on one device."""
+    """Right-hand side, integrator and time-step control of one scene on one device.
+
+    Execution paths (all the same arithmetic; ``tests/test_performance_paths.py`` checks they agree):
+      eager          plain torch ops (solver.compile=false)
+      compiled       torch.compile (inductor: fused C++/OpenMP loops on CPUs, fused Triton kernels
+                     on GPUs) of the right-hand side and of the stage update (solver.compile=true)
+      CUDA graphs    the compiled step captured once and replayed (solver.cuda_graphs, default on
+                     for compiled CUDA runs): one launch per step, which is what small N needs.
+    """
 
     def __init__(self, scene, solver_cfg, device="cpu", dtype=torch.float32, density_bounds=(0.5, 2.0)):
         self.scene = scene
@@ -77,14 +275,37 @@ class Solver:
         self.skin = solver_cfg.skin * self.h
         self.density_bounds = density_bounds
         self._make_search()
+        self.compiled = resolve_compile(getattr(solver_cfg, "compile", False), self.device)
+        self.use_graphs = resolve_cuda_graphs(getattr(solver_cfg, "cuda_graphs", None), self.device, self.compiled)
+        # the "cuda" neighbour op has no host sync and can sit inside a graph; the torch backend
+        # (bincount sizes its output on the host) rebuilds eagerly between graph replays
+        self.graph_rebuild = self.use_graphs and self.backend == "cuda"
+        self._consts = {}
         self.rhs_fn = self._rhs
-        if solver_cfg.compile:
-            self.rhs_fn = torch.compile(self._rhs, dynamic=False)
+        self._advance = self.advance
+        self._wrap = self.scene.domain.wrap
+        if self.compiled:
+            self.rhs_fn = torch.compile(self._rhs, dynamic=False, fullgraph=True)
+            self._advance = torch.compile(self.advance, dynamic=False, fullgraph=True)
+            if self.scene.domain.any_periodic:
+                self._wrap = torch.compile(self.scene.domain.wrap, dynamic=False, fullgraph=True)
+        self._graphs = None
 
     def _make_search(self):
         cutoff = self.kernel.support * self.h + self.skin
         self.search = NeighborSearch(self.scene.domain, cutoff, self.backend, self.cfg.cell_hash,
                                      self.cfg.neighbor_safety)
+        self._graphs = None  # capacities or cutoff changed: recapture
+
+    def _const(self, name, values, dtype=None):
+        """Small constant tensors on the device, made once (no host->device copy per step, which a
+        CUDA graph capture would forbid)."""
+        key = (name, dtype)
+        c = self._consts.get(key)
+        if c is None:
+            c = torch.tensor(values, dtype=dtype, device=self.device)
+            self._consts[key] = c
+        return c
 
     # -- physics ------------------------------------------------------------------------------
     def _rhs(self, s: ParticleState, t, nbrs):
@@ -121,8 +342,7 @@ class Solver:
         dt = self.cfg.cfl * self.h / (cmax + vmax).double()
         dt = torch.minimum(dt, self.cfg.force_cfl * torch.sqrt(self.h / amax.double().clamp(min=1e-30)))
         if self.scene.nu > 0:
-            dt = torch.minimum(dt, torch.tensor(self.cfg.viscous_cfl * self.h**2 / self.scene.nu,
-                                                dtype=torch.float64, device=dt.device))
+            dt = dt.clamp(max=self.cfg.viscous_cfl * self.h**2 / self.scene.nu)
         return dt
 
     def check(self, s: ParticleState) -> torch.Tensor:
@@ -136,9 +356,9 @@ class Solver:
         bad_rho = (fluid & ((rr < lo) | (rr > hi))).any()
         flags = flags | torch.where(bad_rho, DENSITY, 0)
         dom = self.scene.domain
-        lo_t = torch.tensor(dom.lo, dtype=s.pos.dtype, device=s.pos.device)
-        hi_t = torch.tensor(dom.hi, dtype=s.pos.dtype, device=s.pos.device)
-        per = torch.tensor(dom.periodic, device=s.pos.device)
+        lo_t = self._const("lo", dom.lo, s.pos.dtype)
+        hi_t = self._const("hi", dom.hi, s.pos.dtype)
+        per = self._const("per", dom.periodic)
         out = (((s.pos < lo_t) | (s.pos > hi_t)) & ~per).any(1) & fluid
         return flags | torch.where(out.any(), LOST, 0)
 
@@ -178,26 +398,40 @@ class Solver:
         return c
 
     def _amax(self, s, r) -> torch.Tensor:
+        """max |dv/dt| over fluid particles, float64 device scalar."""
         fluid = s.ptype == FLUID
         a = torch.linalg.vector_norm(r.dv_dt, dim=1) if r.dv_dt is not None else torch.zeros_like(s.rho)
-        return torch.where(fluid, a, torch.zeros_like(a)).max()
+        return torch.where(fluid, a, torch.zeros_like(a)).max().double()
 
     def time_step(self, s, carry) -> torch.Tensor:
         if self.cfg.dt is not None:
-            return torch.tensor(self.cfg.dt, dtype=torch.float64, device=self.device)
+            return self._const("dt_fixed", self.cfg.dt, torch.float64)
         return self.stable_dt(s, carry.amax)
 
     # -- one step --------------------------------------------------------------------------
     def step(self, s: ParticleState, nbrs, ref_pos, carry: Carry, t_stop: torch.Tensor, rebuild: bool):
-        """One time step towards t_stop; returns (s, nbrs, ref_pos, carry). No host sync."""
+        """One time step towards t_stop; returns (s, nbrs, ref_pos, carry). No host sync.
+
+        With CUDA graphs the step is one graph replay (two on rebuild steps) on static buffers;
+        the returned tensors are fresh copies, safe to keep."""
+        if self.use_graphs:
+            g = self._graphs
+            if g is None or not g.matches(s, nbrs):
+                g = self._graphs = _Graphs(self, s, nbrs)
+            return g.step(s, nbrs, ref_pos, carry, t_stop, rebuild)
         if rebuild:
-            s = s.replace(pos=self.scene.domain.wrap(s.pos))
+            s = s.replace(pos=self._wrap(s.pos))
             nbrs = self.search.update(s.pos, nbrs)
             s = s.permute(nbrs.order)
             ref_pos = s.pos
-            flags = carry.flags | torch.where(nbrs.overflow, OVERFLOW, 0)
-        else:
-            flags = carry.flags
+            carry = Carry(carry.t, carry.dt, carry.step, carry.flags | torch.where(nbrs.overflow, OVERFLOW, 0),
+                          carry.amax, carry.bad_step)
+        s_new, new = self._core(s, nbrs, ref_pos, carry, t_stop)
+        return s_new, nbrs, ref_pos, new
+
+    def _core(self, s: ParticleState, nbrs, ref_pos, carry: Carry, t_stop: torch.Tensor):
+        """The step on a fixed neighbour list: dt, the integrator's stages, checks, carry update."""
+        flags = carry.flags
         dt_stab = self.time_step(s, carry)
         remaining = (t_stop - carry.t).clamp(min=0.0)
         last = dt_stab >= remaining
@@ -206,7 +440,7 @@ class Solver:
         def rhs(st, t):
             return self.rhs_fn(st, t, nbrs)
 
-        s_new, r0 = self.integrate(rhs, self.advance, s, carry.t, dt)
+        s_new, r0 = self.integrate(rhs, self._advance, s, carry.t, dt)
         moved = dt > 0
         disp = self.scene.domain.displacement(s_new.pos - ref_pos)
         skin_bad = (disp * disp).sum(1).max() > (0.5 * self.skin) ** 2
@@ -214,8 +448,8 @@ class Solver:
         bad_step = torch.where((flags != 0) & (carry.bad_step < 0), carry.step, carry.bad_step)
         new = Carry(t=torch.where(last, t_stop, carry.t + dt), dt=torch.where(moved, dt_stab, carry.dt),
                     step=carry.step + moved.to(torch.int64), flags=flags,
-                    amax=torch.where(moved, self._amax(s, r0), carry.amax), bad_step=bad_step)
-        return s_new, nbrs, ref_pos, new
+                    amax=torch.where(moved, self._amax(s, r0), carry.amax.double()), bad_step=bad_step)
+        return s_new, new
 
     def grow(self, s: ParticleState, nbrs, flags: int):
         """After a recoverable flag: enlarge the neighbour capacity or the skin."""
@@ -227,7 +461,15 @@ class Solver:
 
 
 class Runner:
-    """Drives a Solver from frame to frame: chunks of steps on the device, one host check each."""
+    """Drives a Solver from frame to frame: chunks of steps on the device, one host check each.
+
+    The host state (``t``, ``dt``, ``step_count``, ``steps_run``) mirrors the device carry after
+    every chunk. ``checkpoint_state`` / ``restore`` capture and reinstate everything the loop
+    depends on (state in the current sorted order, neighbour list and capacities, reference
+    positions, carry, skin, counters), so a restored run continues bit for bit.
+    """
+
+    MAX_REGROWTHS = 20  # per frame
 
     def __init__(self, solver: Solver, sync_every: int = 0, max_steps: int | None = None):
         self.solver = solver
@@ -235,7 +477,8 @@ class Runner:
         self.max_steps = max_steps
         self.steps_run = 0  # loop iterations (for rebuild_every)
         self.wall = 0.0
-        self.regrowths = 0
+        self.regrowths = 0  # total over the run
+        self.last_good = None  # after a SimulationError: the state at the start of the failed frame
 
     def start(self, s: ParticleState | None = None, t0: float = 0.0, step0: int = 0):
         sol = self.solver
@@ -259,11 +502,15 @@ class Runner:
             raise ValueError(f"solver.dt={sol.cfg.dt:g} s is above the stability limit {limit:.3g} s "
                              f"(CFL {sol.cfg.cfl}, force criterion); lower it or use adaptive steps (solver.dt=null)")
 
+    def _snapshot(self):
+        return (self.s, self.nbrs, self.ref_pos, self.carry.clone(), self.t, self.dt, self.step_count,
+                self.steps_run, self.solver.skin)
+
     def advance_to(self, t_target: float, on_sync=None):
         """Run until t == t_target (exactly). Recovers from overflow by growing and redoing."""
         sol = self.solver
-        snapshot = (self.s, self.nbrs, self.ref_pos, self.carry.clone(), self.t, self.dt, self.step_count,
-                    self.steps_run)
+        snapshot = self._snapshot()
+        regrowths = 0
         t_stop = torch.tensor(t_target, dtype=torch.float64, device=sol.device)
         t0 = _time.perf_counter()
         while self.t < t_target:
@@ -281,22 +528,30 @@ class Runner:
                                 carry.bad_step.double()]).cpu().tolist()
             flags = int(host[3])
             if flags & RECOVERABLE and not flags & ~RECOVERABLE:
+                if regrowths >= self.MAX_REGROWTHS:
+                    self.last_good = snapshot
+                    self.wall += _time.perf_counter() - t0
+                    what = " and ".join(v for k, v in FLAG_NAMES.items() if flags & k)
+                    raise SimulationError(
+                        f"{what} persists after {regrowths} regrowths (capacity {nbrs.max_neighbors} neighbours, "
+                        f"{nbrs.cell_capacity} per cell) at step {int(host[4])} between t={snapshot[4]:.6g} s "
+                        f"and t={host[0]:.6g} s, {s.n} particles")
                 # restore the frame's start state, enlarge the buffers, redo
-                (self.s, self.nbrs, self.ref_pos, c, self.t, self.dt, self.step_count, self.steps_run) = snapshot
+                (self.s, self.nbrs, self.ref_pos, c, self.t, self.dt, self.step_count, self.steps_run, _) = snapshot
                 self.carry = c.clone()
                 self.nbrs = sol.grow(self.s, self.nbrs, flags)
                 self.s = self.s.permute(self.nbrs.order)
                 self.ref_pos = self.s.pos
                 self.regrowths += 1
-                if self.regrowths > 20:
-                    raise SimulationError("neighbour list keeps overflowing after 20 regrowths")
+                regrowths += 1
                 continue
             if flags:
                 names = ", ".join(v for k, v in FLAG_NAMES.items() if flags & k)
                 nbad = sol.count_bad(s, flags)
                 self.last_good = snapshot
-                raise SimulationError(f"blow-up: {names} at step {int(host[4])} (t <= {host[0]:.6g} s), "
-                                      f"{nbad} particle(s) affected")
+                self.wall += _time.perf_counter() - t0
+                raise SimulationError(f"blow-up: {names} at step {int(host[4])} between t={snapshot[4]:.6g} s "
+                                      f"and t={host[0]:.6g} s, {nbad} of {s.n} particles affected")
             self.s, self.nbrs, self.ref_pos, self.carry = s, nbrs, ref, carry
             self.t, self.dt, self.step_count = host[0], host[1], int(host[2])
             if on_sync is not None:
@@ -309,3 +564,49 @@ class Runner:
     def frame_state(self) -> ParticleState:
         """The current state in original particle order."""
         return self.s.in_original_order()
+
+    # -- checkpoints (host side; see torchsph.checkpoint for the file format) ---------------
+    def checkpoint_state(self, last_good: bool = False) -> dict:
+        """Everything the loop depends on, as CPU tensors and plain numbers (the current state, or
+        with ``last_good`` the state at the start of the frame that failed)."""
+        snap = self.last_good if last_good else self._snapshot()
+        if snap is None:
+            raise ValueError("no last good state to save")
+        s, nbrs, ref_pos, carry, t, dt, step_count, steps_run, skin = snap
+
+        def cpu(x):
+            return None if x is None else x.detach().cpu().clone()
+
+        return {
+            "state": {f.name: cpu(getattr(s, f.name)) for f in fields(s)},
+            "nbrs": {"idx": cpu(nbrs.idx), "count": cpu(nbrs.count), "overflow": cpu(nbrs.overflow),
+                     "order": cpu(nbrs.order), "max_neighbors": int(nbrs.max_neighbors),
+                     "cell_capacity": int(nbrs.cell_capacity)},
+            "ref_pos": cpu(ref_pos),
+            "carry": {k: cpu(getattr(carry, k)) for k in ("t", "dt", "step", "flags", "amax", "bad_step")},
+            "host": {"t": float(t), "dt": float(dt), "step_count": int(step_count), "steps_run": int(steps_run),
+                     "skin": float(skin), "regrowths": int(self.regrowths)},
+        }
+
+    def restore(self, d: dict) -> "Runner":
+        """Reinstate a ``checkpoint_state`` dict (instead of ``start``)."""
+        sol = self.solver
+        dev = sol.device
+
+        def put(x):
+            return None if x is None else x.to(dev)
+
+        host = d["host"]
+        if float(host["skin"]) != sol.skin:  # the skin was enlarged during the first part of the run
+            sol.skin = float(host["skin"])
+            sol._make_search()
+        self.s = ParticleState(**{k: put(v) for k, v in d["state"].items()})
+        nb = d["nbrs"]
+        self.nbrs = NeighborList(put(nb["idx"]), put(nb["count"]), put(nb["overflow"]), put(nb["order"]),
+                                 int(nb["max_neighbors"]), int(nb["cell_capacity"]))
+        self.ref_pos = put(d["ref_pos"])
+        self.carry = Carry(**{k: put(v) for k, v in d["carry"].items()})
+        self.t, self.dt = float(host["t"]), float(host["dt"])
+        self.step_count, self.steps_run = int(host["step_count"]), int(host["steps_run"])
+        self.regrowths = int(host.get("regrowths", 0))
+        return self

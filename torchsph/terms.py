@@ -40,6 +40,10 @@ class Pairs:
     def gather(self, x: torch.Tensor) -> torch.Tensor:
         """x_j for every pair: (N,) -> (N, K), (N, d) -> (N, K, d). Each tensor is gathered once
         per stage, however many terms ask for it."""
+        if torch.compiler.is_compiling():
+            # traced: no id()-keyed cache (it would break dynamo's guards); inductor CSE merges
+            # repeated gathers of the same tensor into one load anyway
+            return x[self.j]
         key = id(x)
         hit = self._cache.get(key)
         if hit is None or hit[0] is not x:
@@ -104,14 +108,22 @@ class PressureGradient:
 def monaghan_pi(s: ParticleState, pr: Pairs, alpha: float, beta: float, eps: float = 0.01) -> torch.Tensor:
     """Monaghan (1992) artificial viscosity Pi_ij (N, K), units m^5/(kg s^2) (i.e. Pa m^3/kg^2 * kg):
     Pi_ij = (-alpha c_ij mu_ij + beta mu_ij^2) / rho_ij   for v_ij . r_ij < 0, else 0,
-    mu_ij = h v_ij . r_ij / (r_ij^2 + eps h^2),  c_ij, rho_ij arithmetic means."""
+    mu_ij = h v_ij . r_ij / (r_ij^2 + eps h^2),  c_ij, rho_ij arithmetic means.
+    Computed once per stage for given (alpha, beta, eps) and state fields: ArtificialViscosity and
+    the AV heating of InternalEnergy share it through the Pairs cache."""
+    key = ("monaghan_pi", alpha, beta, eps)
+    hit = pr._cache.get(key)
+    if hit is not None and hit[0] is s.vel and hit[1] is s.cs and hit[2] is s.rho:
+        return hit[3]
     v_ij = s.vel[:, None, :] - pr.gather(s.vel)
     vr = _dot(v_ij, pr.r_ij)
     mu = pr.h * vr / (pr.r * pr.r + eps * pr.h * pr.h)
     mu = torch.clamp(mu, max=0.0)  # only approaching pairs
     c_ij = 0.5 * (s.cs[:, None] + pr.gather(s.cs))
     rho_ij = 0.5 * (s.rho[:, None] + pr.gather(s.rho))
-    return (-alpha * c_ij * mu + beta * mu * mu) / rho_ij
+    out = (-alpha * c_ij * mu + beta * mu * mu) / rho_ij
+    pr._cache[key] = (s.vel, s.cs, s.rho, out)
+    return out
 
 
 @dataclass(frozen=True)
@@ -175,16 +187,118 @@ class InternalEnergy:
     """Internal-energy equation (report eq. 6) with artificial-viscosity heating:
     de_i/dt = 1/2 sum_j m_j (p_i/rho_i^2 + p_j/rho_j^2 + Pi_ij) v_ij . grad_i W_ij.
     With PressureGradient and ArtificialViscosity (same alpha, beta) it conserves
-    kinetic + internal energy exactly in the semi-discrete sense."""
+    kinetic + internal energy exactly in the semi-discrete sense. ``walls`` as in
+    ArtificialViscosity (AV heating only on the pairs where the AV force acts)."""
 
     alpha: float = 0.0
     beta: float = 0.0
+    walls: bool = False
 
     def __call__(self, s: ParticleState, pr: Pairs, t) -> Rates:
         pi = s.p / s.rho**2
         coef = pi[:, None] + pr.gather(pi)
         if self.alpha or self.beta:
-            coef = coef + monaghan_pi(s, pr, self.alpha, self.beta)
+            pi_ij = monaghan_pi(s, pr, self.alpha, self.beta)
+            if not self.walls:
+                pi_ij = torch.where(pr.gather(s.ptype) == FLUID, pi_ij, 0.0)
+            coef = coef + pi_ij
         v_ij = s.vel[:, None, :] - pr.gather(s.vel)
         de = 0.5 * pr.pair_sum(pr.gather(s.m) * coef * pr.F * _dot(v_ij, pr.r_ij))
         return Rates(None, None, de)
+
+
+@dataclass(frozen=True)
+class TensileCorrection:
+    """Artificial stress against the tensile instability (Monaghan 2000, J. Comput. Phys. 159,
+    290-311; Gray, Monaghan & Swift 2001, Comput. Methods Appl. Mech. Eng. 190, 6641-6662), in its
+    isotropic (fluid) form:
+
+        dv_i/dt += - sum_j m_j (R_i + R_j) f_ij^n grad_i W_ij,   f_ij = W(r_ij) / W(dp),
+        R_i = epsilon |p_i| / rho_i^2  if p_i < 0,  else 0           (m^5/(kg s^2) per kg, i.e. Pa m^6/kg^2),
+
+    dp the initial particle spacing (m), ``w_dp`` = W(dp, h) (1/m^d), n = 4, epsilon ~ 0.2. The
+    added pair "pressure" is repulsive and grows sharply as two particles in tension approach
+    closer than dp, which stops the pairing (clumping) of particles under negative pressure.
+    When the state carries an internal energy, the matching work term
+        de_i/dt += 1/2 sum_j m_j (R_i + R_j) f_ij^n v_ij . grad_i W_ij
+    is added so that kinetic + internal energy stays conserved."""
+
+    w_dp: float
+    epsilon: float = 0.2
+    n: int = 4
+
+    def __call__(self, s: ParticleState, pr: Pairs, t) -> Rates:
+        R = self.epsilon * (-s.p).clamp(min=0.0) / s.rho**2
+        f = (pr.w / self.w_dp) ** self.n
+        coef = pr.gather(s.m) * (R[:, None] + pr.gather(R)) * f * pr.F
+        dv = -pr.pair_sum(coef[..., None] * pr.r_ij)
+        de = None
+        if s.e is not None:
+            v_ij = s.vel[:, None, :] - pr.gather(s.vel)
+            de = 0.5 * pr.pair_sum(coef * _dot(v_ij, pr.r_ij))
+        return Rates(None, dv, de)
+
+
+@dataclass(frozen=True)
+class LaminarViscosity:
+    """Laminar (physical) viscosity of Morris, Fox & Zhu (1997, J. Comput. Phys. 136:214, eq. 8):
+
+        dv_i/dt += sum_j m_j (mu_i + mu_j) r_ij . grad_i W_ij / (rho_i rho_j (r_ij^2 + 0.01 h^2)) v_ij,
+
+    mu = rho nu (Pa s), nu the kinematic viscosity (m^2/s); r_ij . grad_i W_ij = F_ij r_ij^2 < 0,
+    so the term diffuses momentum. Conserves linear momentum (symmetric coefficient).
+    Pairs with walls (``walls=True``, default) see the wall velocity; with ``no_slip=True``
+    (default) the wall (dummy) particle velocity is extrapolated as in Adami, Hu & Adams (2012,
+    J. Comput. Phys. 231:7057, eq. 22-23):  v_w' = 2 v_w - v~_w,  v~_w = sum_f v_f W_wf / sum_f W_wf
+    (Shepard average of the fluid velocity around the wall particle), which puts the no-slip
+    condition on the wall face; ``no_slip=False`` uses the wall's own velocity (zero for fixed walls).
+    Only this term sees v_w'; continuity keeps the true wall velocity."""
+
+    nu: float
+    walls: bool = True
+    no_slip: bool = True
+
+    def __call__(self, s: ParticleState, pr: Pairs, t) -> Rates:
+        vel = s.vel
+        ptype_j = pr.gather(s.ptype)
+        fluid_j = ptype_j == FLUID
+        if self.walls and self.no_slip:
+            wf = torch.where(fluid_j, pr.w, 0.0)
+            den = pr.pair_sum(wf)
+            v_f = pr.pair_sum(wf[..., None] * pr.gather(s.vel)) / den.clamp(min=torch.finfo(den.dtype).tiny)[:, None]
+            wall = (s.ptype != FLUID)[:, None]
+            vel = torch.where(wall, 2.0 * s.vel - torch.where(den[:, None] > 0, v_f, 0.0), s.vel)
+        vel_j = vel[pr.j]
+        v_ij = vel[:, None, :] - vel_j
+        rho_j = pr.gather(s.rho)
+        r2 = pr.r * pr.r
+        coef = pr.gather(s.m) * self.nu * (s.rho[:, None] + rho_j) * pr.F * r2 \
+            / (s.rho[:, None] * rho_j * (r2 + 0.01 * pr.h * pr.h))
+        if not self.walls:
+            coef = torch.where(fluid_j, coef, 0.0)
+        return Rates(None, pr.pair_sum(coef[..., None] * v_ij))
+
+
+@dataclass(frozen=True)
+class ArtificialConductivity:
+    """Artificial thermal conductivity for contact discontinuities (Price 2008, J. Comput. Phys.
+    227:10040, eq. 28, conductive part; signal speed eq. 30):
+
+        de_i/dt += sum_j m_j alpha_u v_sig_ij (e_i - e_j) / rho_ij  (r_ij . grad_i W_ij / r_ij),
+        v_sig_ij = sqrt(|p_i - p_j| / rho_ij),  rho_ij = (rho_i + rho_j)/2,
+
+    r_ij . grad_i W_ij / r_ij = F_ij r_ij < 0, so it diffuses internal energy (J/kg) where the
+    pressure jumps (shocks) but not across a contact in pressure equilibrium; conserves total energy.
+    Fluid-fluid pairs only. It removes the pressure blip ("wall heating") at the contact."""
+
+    alpha_u: float = 1.0
+
+    def __call__(self, s: ParticleState, pr: Pairs, t) -> Rates:
+        if s.e is None:
+            return Rates(None, None, None)
+        rho_ij = 0.5 * (s.rho[:, None] + pr.gather(s.rho))
+        vsig = torch.sqrt((s.p[:, None] - pr.gather(s.p)).abs() / rho_ij)
+        de = s.e[:, None] - pr.gather(s.e)
+        a = pr.gather(s.m) * self.alpha_u * vsig * de / rho_ij * pr.F * pr.r
+        fluid_pair = (s.ptype == FLUID)[:, None] & (pr.gather(s.ptype) == FLUID)
+        return Rates(None, None, pr.pair_sum(torch.where(fluid_pair, a, 0.0)))

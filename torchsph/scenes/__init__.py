@@ -45,6 +45,8 @@ class Scene:
     rho0: float = 1000.0  # reference density (kg/m^3) for the density bounds
     diagnostics: Optional[Callable] = None  # (state, t) -> dict of extra CSV columns
     plots: Optional[Callable] = None  # (outdir: Path, scene) -> None, after the run
+    probes: tuple = ()  # ((name, point), ...): Shepard-interpolated pressure (Pa) written to probes.csv
+    probe_every: int = 0  # steps between probe samples (0: at output frames only)
     meta: dict = field(default_factory=dict)  # extra attributes for the output files
 
 

@@ -1,0 +1,5 @@
+# run settings for the Sod shock tube: density bounds wide enough for the 8:1 density ratio
+defaults:
+  - base_run
+  - _self_
+density_bounds: [0.05, 20.0]

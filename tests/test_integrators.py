@@ -1,0 +1,76 @@
+"""TVD-RK3: third order on a non-autonomous ODE (stage nodes t, t + dt, t + dt/2); Euler first order."""
+import math
+
+import pytest
+import torch
+
+from torchsph.integrators import make_integrator
+from torchsph.state import ParticleState, Rates
+
+
+def _state(y):
+    one = torch.ones(1, dtype=torch.float64)
+    return ParticleState(pos=torch.zeros(1, 1, dtype=torch.float64), vel=torch.zeros(1, 1, dtype=torch.float64),
+                         rho=y * one, p=0 * one, cs=one, m=one, ptype=torch.zeros(1, dtype=torch.int8),
+                         pid=torch.zeros(1, dtype=torch.int64))
+
+
+def _solve(name, n):
+    """dy/dt = cos(t) y + t^2 (time-dependent source), y(0) = 1, to t = 1."""
+    step, _ = make_integrator(name)
+
+    def rhs(s, t):
+        return s, Rates(torch.cos(t) * s.rho + t**2, None)
+
+    def advance(s, r, dt):
+        return s.replace(rho=s.rho + dt * r.drho_dt)
+
+    s = _state(1.0)
+    dt = 1.0 / n
+    t = torch.zeros((), dtype=torch.float64)
+    for _ in range(n):
+        s, _ = step(rhs, advance, s, t, torch.tensor(dt, dtype=torch.float64))
+        t = t + dt
+    return float(s.rho[0])
+
+
+def _reference():
+    from scipy.integrate import solve_ivp
+
+    sol = solve_ivp(lambda t, y: math.cos(t) * y + t**2, (0, 1), [1.0], rtol=1e-13, atol=1e-13)
+    return sol.y[0, -1]
+
+
+@pytest.mark.parametrize("name,order", [("tvd_rk3", 3), ("euler", 1)])
+def test_order_on_non_autonomous_ode(name, order):
+    ref = _reference()
+    e1 = abs(_solve(name, 20) - ref)
+    e2 = abs(_solve(name, 40) - ref)
+    observed = math.log2(e1 / e2)
+    assert abs(observed - order) < 0.25, observed
+
+
+def test_wrong_stage_nodes_would_fail():
+    """Stage nodes t + dt/3, 2dt/3 (as some codes use) lose third order on this ODE: the test can fail."""
+    def bad_rk3(rhs, advance, s0, t, dt):
+        from torchsph.integrators import blend
+        s0, r0 = rhs(s0, t)
+        s1 = advance(s0, r0, dt)
+        s1, r1 = rhs(s1, t + dt / 3)
+        s2 = blend(s0, advance(s1, r1, dt), 0.75, 0.25)
+        s2, r2 = rhs(s2, t + 2 * dt / 3)
+        return blend(s0, advance(s2, r2, dt), 1 / 3, 2 / 3), r0
+
+    import torchsph.integrators as I
+    I.INTEGRATORS["bad"] = (bad_rk3, 3)
+    try:
+        ref = _reference()
+        e1, e2 = abs(_solve("bad", 20) - ref), abs(_solve("bad", 40) - ref)
+        assert math.log2(e1 / e2) < 2.5
+    finally:
+        del I.INTEGRATORS["bad"]
+
+
+def test_unknown_integrator():
+    with pytest.raises(ValueError, match="unknown integrator"):
+        make_integrator("leapfrog9")

@@ -1,0 +1,99 @@
+"""Physics terms: agreement with a brute-force pair sum, conservation (antisymmetry), lattice values."""
+import pytest
+import torch
+
+from torchsph.domain import Domain
+from torchsph.eos import Tait
+from torchsph.geometry import lattice
+from torchsph.kernels import make_kernel
+from torchsph.neighbors import NeighborSearch
+from torchsph.state import ParticleState
+from torchsph.terms import (ArtificialViscosity, Continuity, DensityDiffusion, InternalEnergy, PressureGradient,
+                            make_pairs)
+
+DX = 0.1
+H = 1.3 * DX
+
+
+def _blob(seed=0, n_side=10):
+    gen = torch.Generator().manual_seed(seed)
+    pos = lattice((0.0, 0.0), (n_side * DX, n_side * DX), DX)
+    pos = pos + 0.2 * DX * (torch.rand(pos.shape, generator=gen, dtype=torch.float64) - 0.5)
+    n = pos.shape[0]
+    rho = 1000.0 * (1 + 0.01 * torch.rand(n, generator=gen, dtype=torch.float64))
+    eos = Tait(1000.0, 20.0)
+    s = ParticleState(pos=pos, vel=torch.randn(n, 2, generator=gen, dtype=torch.float64), rho=rho,
+                      p=eos.pressure(rho), cs=eos.sound_speed(rho), m=rho * DX**2,
+                      ptype=torch.zeros(n, dtype=torch.int8), pid=torch.arange(n),
+                      e=torch.rand(n, generator=gen, dtype=torch.float64))
+    kernel = make_kernel("cubic_spline", 2)
+    dom = Domain((-1.0, -1.0), (2.0, 2.0))
+    nbrs = NeighborSearch(dom, 2 * H).allocate(pos)
+    s = s.permute(nbrs.order)
+    return s, make_pairs(s.pos, nbrs, kernel, H, dom), kernel
+
+
+def _brute_continuity(s, kernel):
+    n = s.n
+    out = torch.zeros(n, dtype=torch.float64)
+    for i in range(n):
+        r_ij = s.pos[i] - s.pos
+        r = r_ij.norm(dim=1)
+        near = (r < 2 * H) & (r > 0)
+        F = kernel.grad_factor(r[near], H)
+        out[i] = (s.m[near] * F * ((s.vel[i] - s.vel[near]) * r_ij[near]).sum(1)).sum()
+    return out
+
+
+def test_continuity_equals_brute_force_pair_sum():
+    s, pr, kernel = _blob()
+    got = Continuity()(s, pr, 0.0).drho_dt
+    assert torch.allclose(got, _brute_continuity(s, kernel), rtol=1e-10, atol=1e-8)
+
+
+@pytest.mark.parametrize("term", [PressureGradient(), ArtificialViscosity(alpha=0.5, beta=1.0, walls=True)])
+def test_momentum_terms_conserve_linear_momentum(term):
+    s, pr, _ = _blob(1)
+    dv = term(s, pr, 0.0).dv_dt
+    total = (s.m[:, None] * dv).sum(0)
+    scale = (s.m[:, None] * dv).abs().sum()
+    assert float(total.norm() / scale) < 1e-12
+
+
+def test_density_diffusion_conserves_volume_weighted_sum_and_smooths():
+    s, pr, _ = _blob(2)
+    dd = DensityDiffusion(delta=0.1, c0=20.0, rho0=1000.0)
+    drho = dd(s, pr, 0.0).drho_dt
+    vol = s.m / s.rho
+    assert abs(float((vol * drho).sum())) < 1e-9 * float((vol * drho).abs().sum())
+    # it diffuses: the density variance decreases along the rate
+    dev = s.rho - s.rho.mean()
+    assert float((dev * drho * vol).sum()) < 0
+
+
+def test_energy_equation_balances_pressure_and_viscous_work():
+    """d/dt (KE + IE) = sum m v.dv + sum m de = 0 for pressure + AV with matching InternalEnergy."""
+    s, pr, _ = _blob(3)
+    av = dict(alpha=0.3, beta=0.6)
+    dv = PressureGradient()(s, pr, 0.0).dv_dt + ArtificialViscosity(walls=True, **av)(s, pr, 0.0).dv_dt
+    de = InternalEnergy(**av)(s, pr, 0.0).de_dt
+    power = (s.m[:, None] * s.vel * dv).sum() + (s.m * de).sum()
+    assert abs(float(power)) < 1e-10 * float((s.m * de).abs().sum())
+
+
+def test_uniform_pressure_gives_no_force_inside_a_lattice():
+    n_side = 12
+    pos = lattice((0.0, 0.0), (n_side * DX, n_side * DX), DX)
+    n = pos.shape[0]
+    rho = torch.full((n,), 1000.0, dtype=torch.float64)
+    s = ParticleState(pos=pos, vel=torch.zeros(n, 2, dtype=torch.float64), rho=rho,
+                      p=torch.full((n,), 5e4, dtype=torch.float64), cs=torch.full((n,), 20.0, dtype=torch.float64),
+                      m=rho * DX**2, ptype=torch.zeros(n, dtype=torch.int8), pid=torch.arange(n))
+    dom = Domain((-1.0, -1.0), (2.0, 2.0))
+    nbrs = NeighborSearch(dom, 2 * H).allocate(pos)
+    s = s.permute(nbrs.order)
+    pr = make_pairs(s.pos, nbrs, make_kernel("wendland_c2", 2), H, dom)
+    dv = PressureGradient()(s, pr, 0.0).dv_dt
+    inner = ((s.pos > 3 * DX) & (s.pos < (n_side - 3) * DX)).all(1)
+    edge = ~((s.pos > DX) & (s.pos < (n_side - 1) * DX)).all(1)
+    assert float(dv[inner].norm(dim=1).max()) < 1e-9 * float(dv[edge].norm(dim=1).max())

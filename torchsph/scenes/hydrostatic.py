@@ -1,0 +1,113 @@
+"""Water at rest in a tank (long-time stability of walls, EOS and density diffusion).
+
+Tank W x (H + freeboard) with open top, water depth H = 1 m, width W = 1 m (default), rho0 =
+1000 kg/m^3, g = 9.81 m/s^2, Tait EOS (gamma = 7, c0 = 10 sqrt(g H)), Adami dummy walls, fluid
+started at rest with the hydrostatic density. Terms: Continuity, PressureGradient,
+ArtificialViscosity (alpha, fluid-fluid), DensityDiffusion (delta, with the hydrostatic
+correction), Gravity. ``resolution`` = particles across H. The long version runs to
+t sqrt(g/H) = 100 (t_end = 31.93 s): ``scene.t_star_end=100``; default t* = 10.
+
+Diagnostics: ``p_err_probe`` = max over 7 probes on the centre line x = W/2, y = 0.1 ... 0.7 H, of
+|p_SPH - rho0 g (H - y)| / (rho0 g (H - y)) (Shepard-interpolated pressure; the 1 % criterion);
+``p_err_max`` = max over fluid particles deeper than 0.2 H of |p - p_hyd| / (rho0 g H);
+``n_outside`` = fluid particles outside the tank [0, W] x [0, inf) (must stay 0);
+``ke_norm`` = kinetic energy / (M g H) (must stay bounded, small); ``t_star`` = t sqrt(g/H).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+from ..config import ConfigError
+from ..domain import Domain
+from ..eos import Tait
+from ..geometry import lattice, tank_walls
+from ..probes import interpolate
+from ..state import FLUID
+from ..terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
+from ..walls import AdamiWalls
+from . import Scene, check_no_overlap, make_state, register
+
+PROBE_Y = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)  # / H
+
+
+@dataclass
+class HydrostaticConfig:
+    name: str = "hydrostatic"
+    resolution: int = 20  # particles across H
+    t_end: float = 3.193  # s (t* = 10 for H = 1 m)
+    t_star_end: Optional[float] = None  # t sqrt(g/H) at the end, overrides t_end (long version: 100)
+    H: float = 1.0  # m
+    width: float = 1.0  # m
+    freeboard: float = 0.5  # m of wall above the water
+    rho0: float = 1000.0
+    c0_factor: float = 10.0  # c0 = c0_factor sqrt(g H)
+    gamma: float = 7.0
+    g: float = 9.81
+    alpha: float = 0.02
+    delta: float = 0.1
+    frame_t_star: float = 1.0  # frame interval in t* units
+
+    @staticmethod
+    def validate(c) -> None:
+        if not isinstance(c.resolution, int) or c.resolution < 4:
+            raise ConfigError(f"scene.resolution must be an integer >= 4, got {c.resolution}")
+        if c.resolution > 4000:
+            raise ConfigError(f"scene.resolution={c.resolution} is absurdly fine")
+        for k in ("H", "width", "rho0", "c0_factor", "gamma", "g", "frame_t_star"):
+            if not getattr(c, k) > 0:
+                raise ConfigError(f"scene.{k} must be positive, got {getattr(c, k)}")
+        if c.alpha < 0 or c.delta < 0 or c.freeboard < 0:
+            raise ConfigError("scene.alpha, scene.delta and scene.freeboard must be >= 0")
+        if c.t_star_end is not None and not c.t_star_end > 0:
+            raise ConfigError(f"scene.t_star_end must be positive, got {c.t_star_end}")
+
+
+@register("hydrostatic", HydrostaticConfig)
+def build(c: HydrostaticConfig, solver) -> Scene:
+    H, W = c.H, c.width
+    dx = H / c.resolution
+    h = solver.h_over_dx * dx
+    layers = max(3, int(math.ceil(2.0 * h / dx)))
+    tscale = math.sqrt(H / c.g)
+    t_end = c.t_star_end * tscale if c.t_star_end is not None else c.t_end
+    c0 = c.c0_factor * math.sqrt(c.g * H)
+    eos = Tait(rho0=c.rho0, c0=c0, gamma=c.gamma)
+    fluid = lattice((0.0, 0.0), (W, H), dx)
+    walls = tank_walls((0.0, 0.0), (W, H + c.freeboard), dx, layers=layers, open_top=True)
+    check_no_overlap(fluid, walls, dx)
+    p_hydro = c.rho0 * c.g * (H - fluid[:, 1])
+    state = make_state(fluid, eos.density(p_hydro), eos, dx, walls, rho0=c.rho0)
+    g = (0.0, -c.g)
+    terms = [Continuity(), PressureGradient()]
+    if c.alpha > 0:
+        terms.append(ArtificialViscosity(alpha=c.alpha))
+    if c.delta > 0:
+        terms.append(DensityDiffusion(delta=c.delta, c0=c0, rho0=c.rho0, gravity=g))
+    terms.append(Gravity(g))
+    pad = (layers + 2) * dx
+    domain = Domain((-pad, -pad), (W + pad, H + c.freeboard + pad))
+    mass = float(state.m[state.ptype == FLUID].sum())
+    pref = c.rho0 * c.g * H
+
+    def diagnostics(s, t, kernel, hh):
+        fl = s.ptype == FLUID
+        pts = torch.tensor([[0.5 * W, yy * H] for yy in PROBE_Y], dtype=s.pos.dtype, device=s.pos.device)
+        p_exact = c.rho0 * c.g * (H - pts[:, 1])
+        pp = interpolate(s, s.p, pts, kernel, hh)
+        y = s.pos[fl, 1]
+        deep = y < 0.8 * H
+        ph = c.rho0 * c.g * (H - y)
+        x = s.pos[fl]
+        out = (x[:, 0] < 0) | (x[:, 0] > W) | (x[:, 1] < 0)
+        ke = float(0.5 * (s.m[fl].double() * (s.vel[fl].double() ** 2).sum(1)).sum())
+        return {"t_star": t / tscale, "p_err_probe": float(((pp - p_exact).abs() / p_exact).max()),
+                "p_err_max": float(((s.p[fl] - ph).abs()[deep]).max() / pref), "n_outside": int(out.sum()),
+                "ke_norm": ke / (mass * c.g * H)}
+
+    return Scene(name="hydrostatic", dim=2, dx=dx, domain=domain, state=state, eos=eos, terms=tuple(terms),
+                 boundary=AdamiWalls(eos=eos, gravity=g), t_end=t_end, frame_dt=c.frame_t_star * tscale,
+                 rho0=c.rho0, diagnostics=diagnostics, meta={"H": H, "g": c.g, "resolution": c.resolution})
