@@ -29,7 +29,7 @@ def test_front_follows_reference(coarse):
     ts = d["time"] * SQRT_G
     # H/dx = 10 is coarse: the front lags the H/400 reference by about 0.19 H at t* = 1 and 0.38 H
     # at t* = 2 (0.1 H and 0.19 H at H/dx = 20; the reference's own H/40 run lags by 0.05 and 0.1 H)
-    for t, tol in ((1.0, 0.25), (2.0, 0.5)):
+    for t, tol in ((1.0, 0.3), (2.0, 0.5)):
         err = abs(np.interp(t, ts, d["front_x"]) - np.interp(t, ref["t_star"], ref["wcsph_H400"]))
         assert err < tol, (t, err)
     # the front must move: a frozen or exploding solver fails

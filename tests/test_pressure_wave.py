@@ -85,8 +85,19 @@ def test_energy_conserved_without_deposition(tensile):
     r.advance_to(20 * r.dt)  # ~20 steps, CFL 0.25
     E1, K1 = _total_energy(r.frame_state())
     assert r.step_count >= 15
-    assert abs(K1 - K0) > 0.01 * K0  # energy really is exchanged between kinetic and internal
-    assert abs(E1 - E0) < 1e-4 * K0  # total drift: time-integration error only
+    exchanged = abs(K1 - K0)
+    assert exchanged > 0.1 * K0  # energy really is exchanged between kinetic and internal
+    # total drift is time-integration error only (third order with the EOS applied after every
+    # RK blend; 0.75 % of the exchanged energy before that fix, 0.06 % after)
+    assert abs(E1 - E0) < 0.005 * exchanged
+
+
+def test_pressure_consistent_with_density_after_a_step():
+    scene = _block_scene(False)
+    r = Runner(Solver(scene, SolverConfig(), "cpu", torch.float64)).start()
+    r.advance_to(3 * r.dt)
+    s = r.s
+    assert torch.allclose(s.p, scene.eos.pressure(s.rho, s.e), rtol=0, atol=1e-6 * float(s.p.abs().max()))
 
 
 def test_internal_energy_semi_discrete_balance():

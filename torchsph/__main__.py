@@ -33,12 +33,22 @@ def one_line(err: BaseException) -> str:
             head = head.split("': ", 1)[1]
         opts = [o for o in (err.options or []) if not o.startswith("base_")]
         return head + (f"; choose one of {', '.join(opts)}" if opts else "")
-    msg = "; ".join(lines[:2]) if lines else type(err).__name__
+    from .config import ConfigError
+
+    if isinstance(err, ConfigError):  # already one line for the user
+        return lines[0] if lines else type(err).__name__
+    hints = [ln for ln in lines[1:] if ln.startswith("To ")]
+    rest = [ln for ln in lines[1:] if not ln.startswith("To ")]
+    msg = (lines[0].rstrip(".") if lines else type(err).__name__)
+    if rest:
+        msg += f": {rest[0]}"
     cause = err.__cause__
     if cause is not None and str(cause).strip():
         first = str(cause).strip().splitlines()[0].strip()
         if first and first not in msg:
             msg += f": {first}"
+    if hints:
+        msg += f" ({hints[0][0].lower()}{hints[0][1:]})"
     return msg
 
 
@@ -102,12 +112,9 @@ def _app(cfg) -> None:
 
 
 def main() -> None:
-    full = _traceback_requested(sys.argv[1:])
-    if not full and os.environ.get("HYDRA_FULL_ERROR") != "1":
-        # let Hydra's own errors (unknown scene, bad override) reach us instead of its multi-line report
-        os.environ["HYDRA_FULL_ERROR"] = "1"
-    else:
-        full = True
+    full = _traceback_requested(sys.argv[1:]) or os.environ.get("HYDRA_FULL_ERROR") == "1"
+    # let Hydra's own errors (unknown scene, bad override) reach us instead of its multi-line report
+    os.environ["HYDRA_FULL_ERROR"] = "1"
     try:
         import hydra
 

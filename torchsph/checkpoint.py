@@ -73,8 +73,12 @@ def load(path: Path) -> dict:
         d = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # zip, unpickling, EOF and OS errors alike
         msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise CheckpointError(f"cannot resume: {path} is not a readable torchsph checkpoint "
-                              f"(truncated or foreign file: {msg[:120]})") from err
+        if "Weights only load failed" in msg or len(msg) > 100:
+            msg = f"{type(err).__name__}"
+        with open(path, "rb") as f:
+            zip_magic = f.read(4) == b"PK\x03\x04"
+        what = "a truncated or damaged archive" if zip_magic else "a foreign file"
+        raise CheckpointError(f"cannot resume: {path} is not a readable torchsph checkpoint ({what}: {msg})") from err
     if not isinstance(d, dict) or d.get("format") != FORMAT:
         raise CheckpointError(f"cannot resume: {path} is not a torchsph checkpoint")
     if d.get("version") != VERSION:

@@ -1,9 +1,11 @@
 """Time integrators over the evolved fields (pos, vel, rho, e); the stage schedule lives here,
 the per-particle formulas in ``terms``.
 
-An integrator is ``step(rhs, advance, s, t, dt) -> s`` where
+An integrator is ``step(rhs, advance, s, t, dt, eos) -> (s, rates of the first stage)`` where
   rhs(s, t) -> (s_with_boundary, Rates)   the right-hand side L(u, t) at stage time t,
-  advance(s, rates, dt) -> s + dt L        (fluid particles only, EOS evaluated after).
+  advance(s, rates, dt) -> s + dt L        (fluid particles only, EOS evaluated after),
+  eos(s) -> s                              p and c from rho (and e), applied after every blend,
+so that every stage (and the step's result) has a pressure consistent with its density.
 
 tvd_rk3: third-order TVD Runge-Kutta of Shu & Osher (1988):
   u1 = u0 + dt L(u0, t)
@@ -28,17 +30,21 @@ def blend(a: ParticleState, b: ParticleState, wa: float, wb: float) -> ParticleS
     return b.replace(**ch)
 
 
-def tvd_rk3(rhs, advance, s0: ParticleState, t, dt):
+def _identity(s):
+    return s
+
+
+def tvd_rk3(rhs, advance, s0: ParticleState, t, dt, eos=_identity):
     s0, r0 = rhs(s0, t)
     s1 = advance(s0, r0, dt)
     s1, r1 = rhs(s1, t + dt)
-    s2 = blend(s0, advance(s1, r1, dt), 0.75, 0.25)
+    s2 = eos(blend(s0, advance(s1, r1, dt), 0.75, 0.25))
     s2, r2 = rhs(s2, t + 0.5 * dt)
-    s3 = blend(s0, advance(s2, r2, dt), 1.0 / 3.0, 2.0 / 3.0)
+    s3 = eos(blend(s0, advance(s2, r2, dt), 1.0 / 3.0, 2.0 / 3.0))
     return s3, r0
 
 
-def euler(rhs, advance, s0: ParticleState, t, dt):
+def euler(rhs, advance, s0: ParticleState, t, dt, eos=_identity):
     s0, r0 = rhs(s0, t)
     return advance(s0, r0, dt), r0
 

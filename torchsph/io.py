@@ -27,6 +27,7 @@ import h5py
 import numpy as np
 
 from . import __version__
+from .config import ConfigError
 
 GROUP = "00000"
 
@@ -75,7 +76,7 @@ def fsync_path(path: Path) -> None:
         os.close(dfd)
 
 
-class TrajectoryError(ValueError):
+class TrajectoryError(ConfigError):
     """A trajectory file that cannot be continued (one line for the user)."""
 
 
@@ -187,12 +188,14 @@ class TrajectoryWriter:
         if k >= self.capacity:  # more frames than planned (rare): a larger copy first
             self._rebuild(self.path, k, max(2 * self.capacity, k + 1), compact=False)
         data = {"position": pos, "velocity": vel, "density": rho, "pressure": p}
-        with h5py.File(self.path, "r+") as f:  # 1: the frame's bytes, in reserved space
+        # no HDF5 file lock: a reader (ParaView, h5py) holding the file open must not stop the run;
+        # appends change no metadata, so a reader sees every counted frame consistently
+        with h5py.File(self.path, "r+", locking=False) as f:  # 1: the frame's bytes, in reserved space
             g = f[GROUP]
             for name, _ in self.FIELDS:
                 g[name][k] = np.asarray(data[name], dtype=np.float32)
             g["time"][k] = t
-        with h5py.File(self.path, "r+") as f:  # 2: then the count, modified in place
+        with h5py.File(self.path, "r+", locking=False) as f:  # 2: then the count, modified in place
             f.attrs.modify("num_frames", np.int64(k + 1))
         self.frames = k + 1
         self.write_xdmf()
@@ -209,13 +212,13 @@ class TrajectoryWriter:
             self.write_xdmf()
 
     def write_xdmf(self) -> None:
-        with h5py.File(self.path, "r") as f:
+        with h5py.File(self.path, "r", locking=False) as f:
             times = f[GROUP]["time"][: self.frames]
         write_xdmf(self.path, times, self.n, self.dim, rows=self.capacity)
 
 
 def write_xdmf(self) -> None:
-        with h5py.File(self.path, "r") as f:
+        with h5py.File(self.path, "r", locking=False) as f:
             times = f[GROUP]["time"][: self.frames]
         write_xdmf(self.path, times, self.n, self.dim)
 

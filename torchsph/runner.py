@@ -207,7 +207,7 @@ class _Graphs:
         nbrs = NeighborList(self.idx, self.count, self.overflow, self.order, self.K, self.S)
         carry = Carry(t=self.Cf[0], dt=self.Cf[1], step=self.Ci[0], flags=self.Ci[1], amax=self.Cf[2],
                       bad_step=self.Ci[2])
-        s_new, c = sol._core(s, nbrs, self.ref, carry, self.t_stop)
+        s_new, c = sol._core_fn(s, nbrs, self.ref, carry, self.t_stop)
         cols = [s_new.pos, s_new.vel, s_new.rho[:, None], s_new.p[:, None], s_new.cs[:, None], s_new.m[:, None]]
         if self.has_e:
             cols.append(s_new.e[:, None])
@@ -240,7 +240,12 @@ class _Graphs:
         if rebuild:
             if self.sol.graph_rebuild:
                 if self.g_rebuild is None:
-                    self.g_rebuild = self._capture(self._rebuild_body)
+                    try:
+                        self.g_rebuild = self._capture(self._rebuild_body)
+                    except Exception as err:
+                        raise RuntimeError(f"capturing the neighbour rebuild ({self.sol.backend} backend) in a CUDA "
+                                           "graph failed; set solver.graph_rebuild=false to rebuild eagerly "
+                                           "between graph replays") from err
                 self.g_rebuild.replay()
             else:
                 self._rebuild_body()
@@ -279,16 +284,31 @@ class Solver:
         self.use_graphs = resolve_cuda_graphs(getattr(solver_cfg, "cuda_graphs", None), self.device, self.compiled)
         # the "cuda" neighbour op has no host sync and can sit inside a graph; the torch backend
         # (bincount sizes its output on the host) rebuilds eagerly between graph replays
-        self.graph_rebuild = self.use_graphs and self.backend == "cuda"
+        self.graph_rebuild = self.use_graphs and self.backend == "cuda" and \
+            bool(getattr(solver_cfg, "graph_rebuild", True))
         self._consts = {}
         self.rhs_fn = self._rhs
         self._advance = self.advance
         self._wrap = self.scene.domain.wrap
         if self.compiled:
+            # every Solver adds guard entries to the same code objects (one per scene/size); the
+            # default limit (8) would make later solvers fall back to eager silently
+            for key in ("cache_size_limit", "recompile_limit", "accumulated_cache_size_limit",
+                        "accumulated_recompile_limit"):
+                if hasattr(torch._dynamo.config, key):
+                    setattr(torch._dynamo.config, key, max(getattr(torch._dynamo.config, key), 512))
             self.rhs_fn = torch.compile(self._rhs, dynamic=False, fullgraph=True)
             self._advance = torch.compile(self.advance, dynamic=False, fullgraph=True)
             if self.scene.domain.any_periodic:
                 self._wrap = torch.compile(self.scene.domain.wrap, dynamic=False, fullgraph=True)
+        # compile scope "step": the whole fixed-list step (dt, RK stages, checks) as one graph
+        # (fewest kernels; longer compile); "rhs": right-hand side and stage update only
+        self.compile_scope = str(getattr(solver_cfg, "compile_scope", "rhs"))
+        if self.compile_scope not in ("rhs", "step"):
+            raise ValueError(f"solver.compile_scope must be rhs or step, got {self.compile_scope!r}")
+        self._core_fn = self._core
+        if self.compiled and self.compile_scope == "step":
+            self._core_fn = torch.compile(self._core, dynamic=False, fullgraph=True)
         self._graphs = None
 
     def _make_search(self):
@@ -332,6 +352,10 @@ class Solver:
         ch["p"] = self.scene.eos.pressure(ch["rho"], e)
         ch["cs"] = self.scene.eos.sound_speed(ch["rho"], e)
         return s.replace(**ch)
+
+    def apply_eos(self, s: ParticleState) -> ParticleState:
+        """p and c from rho (and e): the EOS after an integrator's blend of stages."""
+        return s.replace(p=self.scene.eos.pressure(s.rho, s.e), cs=self.scene.eos.sound_speed(s.rho, s.e))
 
     def stable_dt(self, s: ParticleState, amax: torch.Tensor) -> torch.Tensor:
         """min of CFL (c + |v|), force and viscous limits (s), float64 device scalar."""
@@ -426,7 +450,7 @@ class Solver:
             ref_pos = s.pos
             carry = Carry(carry.t, carry.dt, carry.step, carry.flags | torch.where(nbrs.overflow, OVERFLOW, 0),
                           carry.amax, carry.bad_step)
-        s_new, new = self._core(s, nbrs, ref_pos, carry, t_stop)
+        s_new, new = self._core_fn(s, nbrs, ref_pos, carry, t_stop)
         return s_new, nbrs, ref_pos, new
 
     def _core(self, s: ParticleState, nbrs, ref_pos, carry: Carry, t_stop: torch.Tensor):
@@ -440,7 +464,7 @@ class Solver:
         def rhs(st, t):
             return self.rhs_fn(st, t, nbrs)
 
-        s_new, r0 = self.integrate(rhs, self._advance, s, carry.t, dt)
+        s_new, r0 = self.integrate(rhs, self._advance, s, carry.t, dt, self.apply_eos)
         moved = dt > 0
         disp = self.scene.domain.displacement(s_new.pos - ref_pos)
         skin_bad = (disp * disp).sum(1).max() > (0.5 * self.skin) ** 2
@@ -534,7 +558,7 @@ class Runner:
                     what = " and ".join(v for k, v in FLAG_NAMES.items() if flags & k)
                     raise SimulationError(
                         f"{what} persists after {regrowths} regrowths (capacity {nbrs.max_neighbors} neighbours, "
-                        f"{nbrs.cell_capacity} per cell) at step {int(host[4])} between t={snapshot[4]:.6g} s "
+                        f"{nbrs.cell_capacity} per cell) at step {int(host[4]) + 1} between t={snapshot[4]:.6g} s "
                         f"and t={host[0]:.6g} s, {s.n} particles")
                 # restore the frame's start state, enlarge the buffers, redo
                 (self.s, self.nbrs, self.ref_pos, c, self.t, self.dt, self.step_count, self.steps_run, _) = snapshot
@@ -550,7 +574,7 @@ class Runner:
                 nbad = sol.count_bad(s, flags)
                 self.last_good = snapshot
                 self.wall += _time.perf_counter() - t0
-                raise SimulationError(f"blow-up: {names} at step {int(host[4])} between t={snapshot[4]:.6g} s "
+                raise SimulationError(f"blow-up: {names} at step {int(host[4]) + 1} between t={snapshot[4]:.6g} s "
                                       f"and t={host[0]:.6g} s, {nbad} of {s.n} particles affected")
             self.s, self.nbrs, self.ref_pos, self.carry = s, nbrs, ref, carry
             self.t, self.dt, self.step_count = host[0], host[1], int(host[2])

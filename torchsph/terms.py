@@ -214,7 +214,7 @@ class TensileCorrection:
     isotropic (fluid) form:
 
         dv_i/dt += - sum_j m_j (R_i + R_j) f_ij^n grad_i W_ij,   f_ij = W(r_ij) / W(dp),
-        R_i = epsilon |p_i| / rho_i^2  if p_i < 0,  else 0           (m^5/(kg s^2) per kg, i.e. Pa m^6/kg^2),
+        R_i = epsilon |p_i| / rho_i^2  if p_i < 0,  else 0           (Pa m^6/kg^2, like p/rho^2),
 
     dp the initial particle spacing (m), ``w_dp`` = W(dp, h) (1/m^d), n = 4, epsilon ~ 0.2. The
     added pair "pressure" is repulsive and grows sharply as two particles in tension approach

@@ -2,7 +2,9 @@
 
 Left state (rho, u, p) = (1, 0, 1) on x < 0.5 m, right (0.125, 0, 0.1), gamma = 1.4, t_end =
 0.2 s, exact solution ``exact.sod_shock_tube``. Particles of equal mass: spacing dx_L on the left
-and dx_R = 8 dx_L on the right (density ratio). The smoothing length is uniform (the solver has one
+and dx_R = 8 dx_L on the right (density ratio); rho and p jump through a logistic of width
+``smooth`` dx_R (a sharp jump between equal-mass particles tears the first right particle off
+with continuity density), particles placed on the mass coordinate. The smoothing length is uniform (the solver has one
 h): h = h_over_dx * dx_R, so the coarse side has the usual neighbour count and the dense side 8x
 more. The tube is [0, 1] m; beyond each end, frozen particles (ptype SOLID_WALL, never advanced)
 continue the initial state over 3 h, so the end waves do not reach the solution by t = 0.2 s.
@@ -11,8 +13,9 @@ InternalEnergy (with the same AV heating), ArtificialConductivity (Price 2008, a
 ``resolution`` = particles per metre on the left (dense) side.
 
 Diagnostics (at each frame): positions (m) of the rarefaction head, the contact and the shock
-measured from the SPH profile (``x_head``, ``x_contact``, ``x_shock``), their errors in units of h
-against the exact ones (``err_head_h`` ...), and ``osc`` = the largest overshoot of the density
+measured from the SPH profile (``x_head``, ``x_contact``, ``x_shock``, level crossings, see
+``_wave_positions``), their errors in units of h against the same crossings of the exact profile
+(``err_head_h`` ...), and ``osc`` = the largest overshoot of the density
 and velocity profiles beyond the exact range of values in the plateaus, relative to the jump.
 
 Run config: the density leaves the default bounds 0.5..2 rho0, so this scene's config selects
@@ -48,6 +51,7 @@ class ShockTubeConfig:
     alpha: float = 1.0
     beta: float = 2.0
     alpha_u: float = 1.0  # artificial conductivity (0: off)
+    smooth: float = 1.0  # width of the initial logistic transition in rho and p, in units of dx_R (0: sharp)
     frame_dt: float = 0.02  # s
 
     @staticmethod
@@ -67,17 +71,27 @@ class ShockTubeConfig:
             raise ConfigError("scene.alpha, beta, alpha_u must be >= 0")
 
 
+def _crossing(x: np.ndarray, f: np.ndarray, level: float, last: bool = False) -> float:
+    """First (or last) x where f crosses ``level`` (linear interpolation between samples)."""
+    d = np.sign(f - level)
+    idx = np.nonzero(d[1:] != d[:-1])[0]
+    if len(idx) == 0:
+        return float("nan")
+    i = idx[-1] if last else idx[0]
+    return float(x[i] + (level - f[i]) * (x[i + 1] - x[i]) / (f[i + 1] - f[i]))
+
+
 def _wave_positions(x: np.ndarray, rho: np.ndarray, u: np.ndarray, p: np.ndarray, ex) -> dict:
-    """Rarefaction head: first x where p drops below p_L - 5 % of (p_L - p*); shock: last x where
-    u exceeds half u*; contact: where rho crosses (rho*_L + rho*_R)/2 between the two."""
+    """Feature positions (m) of a sampled profile: rarefaction head = first crossing of
+    p = p_L - (p_L - p*)/2 (mid-fan: the kink at the head itself is rounded over ~2h); shock = last crossing of u = u*/2; contact = first crossing of
+    rho = (rho*_L + rho*_R)/2 right of the rarefaction tail. Applied to the SPH and to the exact
+    profile alike, so the smoothing of a jump over ~h is not counted as a position error."""
     pl = p[0]
-    head = x[np.argmax(p < pl - 0.05 * (pl - ex.p_star))]
-    shock_idx = np.nonzero(u > 0.5 * ex.u_star)[0]
-    shock = x[shock_idx[-1]] if len(shock_idx) else np.nan
-    rmid = 0.5 * (ex.rho_star_left + ex.rho_star_right)
-    sel = (x > head) & (x < shock) & (rho < rmid)
-    contact = x[np.nonzero(sel)[0][0]] if sel.any() else np.nan
-    return {"head": float(head), "contact": float(contact), "shock": float(shock)}
+    head = _crossing(x, p, pl - 0.5 * (pl - ex.p_star))
+    shock = _crossing(x, u, 0.5 * ex.u_star, last=True)
+    sel = x > head
+    contact = _crossing(x[sel], rho[sel], 0.5 * (ex.rho_star_left + ex.rho_star_right))
+    return {"head": head, "contact": contact, "shock": shock}
 
 
 @register("shock_tube", ShockTubeConfig)
@@ -86,13 +100,23 @@ def build(c: ShockTubeConfig, solver) -> Scene:
     dxr = dxl * c.rho_l / c.rho_r
     h = solver.h_over_dx * dxr
     ext = 3.0 * h  # frozen continuation beyond each end
-    xl = np.arange(c.x0 - 0.5 * dxl, -ext, -dxl)[::-1]
-    xr = np.arange(c.x0 + 0.5 * dxr, 1.0 + ext, dxr)
-    x = np.concatenate([xl, xr])
-    left = x < c.x0
+    w = c.smooth * dxr
+
+    def step(x, a, b):  # a on the left, b on the right, logistic of width w
+        return b + (a - b) / (1.0 + np.exp(np.clip((x - c.x0) / w, -60, 60))) if w > 0 else np.where(x < c.x0, a, b)
+
+    # equal-mass particles: place particle k at mass coordinate (k + 1/2) m, from the x0 outward
+    m = c.rho_l * dxl
+    xf = np.linspace(-ext - 2 * dxr, 1.0 + ext + 2 * dxr, 400001)
+    mf = np.concatenate([[0.0], np.cumsum(0.5 * (step(xf[1:], c.rho_l, c.rho_r) + step(xf[:-1], c.rho_l, c.rho_r)) * np.diff(xf))])
+    m0 = np.interp(c.x0, xf, mf)
+    kl = np.arange(int((m0 - mf[0]) / m) - 1)
+    kr = np.arange(int((mf[-1] - m0) / m) - 1)
+    x = np.concatenate([np.interp(m0 - (kl[::-1] + 0.5) * m, mf, xf), np.interp(m0 + (kr + 0.5) * m, mf, xf)])
+    x = x[(x > -ext) & (x < 1.0 + ext)]
     n = len(x)
-    rho = np.where(left, c.rho_l, c.rho_r)
-    p = np.where(left, c.p_l, c.p_r)
+    rho = step(x, c.rho_l, c.rho_r)
+    p = step(x, c.p_l, c.p_r)
     e = p / ((c.gamma - 1.0) * rho)
     frozen = (x < 0.0) | (x > 1.0)
     eos = IdealGas(gamma=c.gamma)
@@ -100,7 +124,7 @@ def build(c: ShockTubeConfig, solver) -> Scene:
     rho_t, e_t = t(rho), t(e)
     state = ParticleState(pos=t(x)[:, None], vel=torch.zeros(n, 1, dtype=torch.float64), rho=rho_t,
                           p=eos.pressure(rho_t, e_t), cs=eos.sound_speed(rho_t, e_t),
-                          m=torch.full((n,), c.rho_l * dxl, dtype=torch.float64),
+                          m=torch.full((n,), m, dtype=torch.float64),
                           ptype=torch.tensor(np.where(frozen, SOLID_WALL, FLUID), dtype=torch.int8),
                           pid=torch.arange(n), e=e_t)
     terms = [Continuity(), PressureGradient(), ArtificialViscosity(alpha=c.alpha, beta=c.beta),
@@ -126,17 +150,17 @@ def build(c: ShockTubeConfig, solver) -> Scene:
                 out[k] = 0.0
             return out
         got = _wave_positions(xs, r, u, pp, ex)
-        exact = {"head": ex.positions["left_head"], "contact": ex.positions["contact"],
-                 "shock": ex.positions["right_shock"]}
+        xe = np.linspace(0.0, 1.0, 20001)
+        exf = sod_shock_tube(xe, tt, c.x0, left_s, right_s, c.gamma)
+        exact = _wave_positions(xe, exf.rho, exf.u, exf.p, exf)
         for k in ("head", "contact", "shock"):
             out[f"x_{k}"] = got[k]
         for k in ("head", "contact", "shock"):
             out[f"err_{k}_h"] = abs(got[k] - exact[k]) / hh
         # overshoots beyond the exact plateau values, away (2h) from the wave fronts
         far = np.ones_like(xs, dtype=bool)
-        for k in ("head", "contact", "shock"):
-            far &= np.abs(xs - exact[k]) > 3 * hh
-        far &= np.abs(xs - ex.positions["left_tail"]) > 3 * hh
+        for k in ("left_head", "left_tail", "contact", "right_shock"):
+            far &= np.abs(xs - ex.positions[k]) > 3 * hh
         osc = 0.0
         for a, b, jump in ((u, ex.u, ex.u_star), (r, ex.rho, c.rho_l - c.rho_r), (pp, ex.p, c.p_l - c.p_r)):
             osc = max(osc, float(np.abs(a - b)[far].max() / jump))

@@ -44,7 +44,7 @@ class TaylorGreenConfig:
     rho0: float = 1.0  # kg/m^3
     c0: float = 10.0  # m/s
     gamma: float = 1.0  # Tait exponent (1: linear EOS)
-    p_background: float = 1.0  # Pa (= 0.01 rho0 c0^2 = rho0 U^2)
+    p_background: float = 0.0  # Pa (0: with shifting best; 1 = rho0 U^2 gave 34 % vs 20 % error at 20^2)
     delta: float = 0.0  # density diffusion coefficient (0: off)
     shifting: float = 1.0  # particle shifting (Sun et al. 2017) strength, in units of CFL Ma (0: off)
     frame_dt: float = 0.05  # s

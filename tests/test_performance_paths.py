@@ -1,0 +1,99 @@
+"""The fast paths agree with the reference (eager) path, on the CPU.
+
+The CUDA-graph path needs a GPU: scripts/gpu_checks.py checks it there against the CPU.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from torchsph.app import build_scene, compose
+from torchsph.runner import Runner, Solver, resolve_compile, resolve_cuda_graphs
+
+
+def _solver(**over):
+    cfg = compose(["scene.H_over_dx=10"])
+    scfg = OmegaConf.to_object(cfg.solver)
+    for k, v in over.items():
+        setattr(scfg, k, v)
+    return Solver(build_scene(cfg), scfg, "cpu", torch.float64)
+
+
+def _run(sol, steps=6):
+    r = Runner(sol, max_steps=steps).start()
+    r.advance_to(1e9)
+    return r
+
+
+def test_compiled_step_matches_eager():
+    a = _run(_solver(compile=False))
+    b = _run(_solver(compile=True))
+    sa, sb = a.frame_state(), b.frame_state()
+    assert a.step_count == b.step_count
+    for f in ("pos", "vel", "rho", "p"):
+        torch.testing.assert_close(getattr(sa, f), getattr(sb, f), rtol=1e-10, atol=1e-9)
+    assert float(a.carry.t) == pytest.approx(float(b.carry.t), rel=1e-12)
+
+
+def test_neighbour_reuse_matches_every_step_rebuild():
+    """rebuild_every > 1 with a covering skin gives the same physics (same pair set in the
+    kernel support) up to round-off."""
+    a = _run(_solver(compile=False, skin=0.5), steps=8)
+    b = _run(_solver(compile=False, skin=0.5, rebuild_every=4), steps=8)
+    sa, sb = a.frame_state(), b.frame_state()
+    torch.testing.assert_close(sa.pos, sb.pos, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(sa.rho, sb.rho, rtol=1e-9, atol=1e-6)
+
+
+def test_gather_compiles_without_cache():
+    from torchsph.terms import Pairs
+
+    j = torch.tensor([[1, 2], [0, 2], [0, 1]])
+    z = torch.zeros(3, 2)
+    pr = Pairs(j, torch.zeros(3, 2, 2), z, z, z, 1.0)
+    x = torch.tensor([1.0, 2.0, 3.0])
+
+    @torch.compile(fullgraph=True)
+    def f(x):
+        return pr.gather(x) + pr.gather(x)
+
+    torch.testing.assert_close(f(x), 2 * x[j])
+    assert pr.gather(x) is pr.gather(x)  # eager: cached
+
+
+def test_mode_resolution_raises_instead_of_falling_back():
+    cpu, gpu = torch.device("cpu"), torch.device("cuda")
+    assert resolve_compile("auto", cpu) is False and resolve_compile("auto", gpu) is True
+    assert resolve_cuda_graphs(None, cpu, True) is False
+    assert resolve_cuda_graphs(None, gpu, True) is True
+    with pytest.raises(ValueError):
+        resolve_cuda_graphs(True, cpu, True)
+    with pytest.raises(ValueError):
+        resolve_cuda_graphs(True, gpu, False)
+    with pytest.raises(ValueError):
+        resolve_compile("maybe", cpu)
+
+
+def test_graph_buffer_bookkeeping_matches_eager(monkeypatch):
+    """The CUDA-graph path's static buffers, packing, copies in/out and rebuild handling, with the
+    capture replaced by direct calls (runs on a CPU): bit-identical to the eager path."""
+    from torchsph import runner as R
+
+    class Direct:
+        def __init__(self, body):
+            self.replay = body
+
+    monkeypatch.setattr(R._Graphs, "_capture", lambda self, body, warmup=2: Direct(body))
+    monkeypatch.setattr(R.torch.cuda, "graph_pool_handle", lambda: None)
+    out = []
+    for graphs in (False, True):
+        sol = _solver(compile=False, skin=0.5, rebuild_every=3)
+        sol.use_graphs = sol.graph_rebuild = graphs
+        r = Runner(sol, sync_every=4, max_steps=13).start()
+        r.advance_to(1e9)
+        out.append((r.frame_state(), r.carry, r.step_count))
+    (sa, ca, na), (sb, cb, nb) = out
+    assert na == nb == 13 and float(ca.t) == float(cb.t)
+    for f in ("pos", "vel", "rho", "p", "cs", "m", "pid", "ptype"):
+        assert torch.equal(getattr(sa, f), getattr(sb, f)), f

@@ -1,0 +1,91 @@
+"""Coarse verification runs of the scenes of issue 5 (CPU, seconds each): the tolerances fail when
+the physics is wrong (no viscosity, wrong sign, no walls, wrong wave speeds), not on noise."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchsph.app import compose, run
+from torchsph.eos import IdealGas
+
+# torch's intra-op worker threads do not inherit set_flush_denormal: with 2+ threads kernel tails
+# make subnormals and the CPU runs ~100x slower. One thread keeps these tests fast.
+torch.set_num_threads(1)
+
+BASE = ["output.trajectory=false", "output.plots=false", "output.progress=false", "dtype=float64"]
+
+
+def _run(tmp_path, overrides):
+    return run(compose(overrides + BASE), tmp_path, progress=False)
+
+
+def _last(res, key):
+    return float(res.diagnostics[key][-1])
+
+
+def test_laminar_viscosity_shear_wave():
+    """Morris viscosity on a periodic shear wave u = sin(k y): dv/dt = -nu k^2 u within 5 %."""
+    from torchsph.app import build_scene
+    from torchsph.runner import Solver
+    from torchsph.terms import LaminarViscosity, make_pairs
+
+    cfg = compose(["scene=taylor_green", "scene.resolution=40"])
+    sc = build_scene(cfg)
+    sol = Solver(sc, cfg.solver, "cpu", torch.float64)
+    s = sol.initial_state()
+    k = 2 * math.pi
+    vel = torch.zeros_like(s.vel)
+    vel[:, 0] = torch.sin(k * s.pos[:, 1])
+    s = s.replace(vel=vel, rho=torch.ones_like(s.rho), m=torch.full_like(s.m, 1 / 1600))
+    nb = sol.allocate(s)
+    s = s.permute(nb.order)
+    pr = make_pairs(s.pos, nb, sol.kernel, sol.h, sc.domain)
+    a = LaminarViscosity(nu=0.01)(s, pr, 0).dv_dt
+    ex = -0.01 * k * k * torch.sin(k * s.pos[:, 1])
+    assert float((a[:, 0] * ex).sum() / (ex * ex).sum()) == pytest.approx(1.0, abs=0.05)
+    assert float(a[:, 1].abs().max()) < 1e-10
+
+
+def test_ideal_gas():
+    eos = IdealGas(gamma=1.4)
+    rho, e = torch.tensor([1.0, 0.125]), torch.tensor([2.5, 2.0])
+    assert torch.allclose(eos.pressure(rho, e), torch.tensor([1.0, 0.1]))
+    assert torch.allclose(eos.sound_speed(rho, e), torch.sqrt(1.4 * eos.pressure(rho, e) / rho))
+
+
+def test_taylor_green_decay(tmp_path):
+    res = _run(tmp_path, ["scene=taylor_green", "scene.resolution=20", "scene.t_end=0.4"])
+    err = _last(res, "decay_rate_err")
+    assert abs(err) < 0.4  # 20^2: ~+20 %; inviscid or unstable runs give -1 or >> 1
+    amp = res.diagnostics["amp"]
+    assert np.all(np.diff(amp) < 0) and amp[-1] > 0.5
+    assert (tmp_path / "diagnostics.csv").exists() and (tmp_path / "config.yaml").exists()
+
+
+def test_poiseuille_startup(tmp_path):
+    res = _run(tmp_path, ["scene=poiseuille", "scene.resolution=10", "scene.t_end=0.05"])
+    assert _last(res, "profile_err") < 0.03  # of u_max; measured 1.4 % at 10 across
+    assert _last(res, "u_center") == pytest.approx(_last(res, "u_center_exact"), rel=0.03)
+
+
+def test_hydrostatic_tank(tmp_path):
+    res = _run(tmp_path, ["scene=hydrostatic", "scene.resolution=8", "scene.t_star_end=2"])
+    assert _last(res, "p_err_max") < 0.08  # of rho g H, 8 particles across H
+    assert int(res.diagnostics["n_outside"].max()) == 0
+    assert float(res.diagnostics["ke_norm"].max()) < 1e-3
+
+
+def test_sod_shock_tube(tmp_path):
+    res = _run(tmp_path, ["scene=shock_tube", "run=shock_tube", "scene.resolution=400"])
+    for k in ("err_head_h", "err_contact_h", "err_shock_h"):
+        assert _last(res, k) < 2.0, k
+    assert _last(res, "osc") < 0.15  # 400/m (h = 0.026 m): ~10 %; 1600/m: ~6 %
+    assert _last(res, "rho_l1") < 0.05
+
+
+def test_dam_break_3d_builds_and_steps(tmp_path):
+    res = _run(tmp_path, ["scene=dam_break_3d", "scene.resolution=4", "run.max_steps=2"])
+    assert res.steps == 2
+    assert set(res.diagnostics) >= {"p_P1", "p_P3", "front_x"}
+    assert np.isfinite(res.diagnostics["kinetic_energy"]).all()

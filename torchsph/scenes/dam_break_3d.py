@@ -1,0 +1,96 @@
+"""3D dam break with a box obstacle: SPHERIC benchmark Test 2 (Kleefsman et al. 2005, MARIN).
+
+Tank 3.22 x 1.0 x 1.0 m (x, y, z; y in [-0.5, 0.5], open top), water column 1.228 x 1.0 x 0.55 m at
+the x = 0 end, box obstacle 0.16 (x) x 0.40 (y) x 0.161 (z) m centred at x = 2.5 m, y = 0, on the
+floor (filled with fixed wall particles). Tait EOS (gamma = 7, c0 = 10 sqrt(g H), H = 0.55 m),
+Adami walls, ArtificialViscosity + DensityDiffusion + Gravity, fluid started hydrostatic.
+``resolution`` = particles across H = 0.55 m.
+
+Diagnostics: ``p_P1``, ``p_P3`` (Pa) = SPH (Shepard) pressure at the obstacle face facing the flow,
+x = 2.42 m, y = 0, z = 0.021 m (P1) and 0.101 m (P3), as in
+``torchsph/data/spheric_test2_kleefsman2005_obstacle_pressure_exp.csv`` (columns t* = t sqrt(g/H),
+P/(rho g H)); ``front_x`` (m).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ..config import ConfigError
+from ..domain import Domain
+from ..eos import Tait
+from ..geometry import lattice, tank_walls
+from ..probes import interpolate
+from ..state import FLUID
+from ..terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
+from ..walls import AdamiWalls
+from . import Scene, check_no_overlap, make_state, register
+
+PROBES = {"P1": (2.42, 0.0, 0.021), "P3": (2.42, 0.0, 0.101)}
+
+
+@dataclass
+class DamBreak3DConfig:
+    name: str = "dam_break_3d"
+    resolution: int = 20  # particles across H = 0.55 m
+    t_end: float = 1.5  # s (t* = 6.3)
+    H: float = 0.55
+    column_length: float = 1.228
+    tank: tuple = (3.22, 1.0, 1.0)
+    obstacle_size: tuple = (0.16, 0.40, 0.161)
+    obstacle_x: float = 2.5
+    rho0: float = 1000.0
+    c0_factor: float = 10.0  # c0 = c0_factor sqrt(g H)
+    gamma: float = 7.0
+    g: float = 9.81
+    alpha: float = 0.02
+    delta: float = 0.1
+    frame_dt: float = 0.02
+
+    @staticmethod
+    def validate(c) -> None:
+        if not isinstance(c.resolution, int) or c.resolution < 3:
+            raise ConfigError(f"scene.resolution must be an integer >= 3, got {c.resolution}")
+        if c.resolution > 1000:
+            raise ConfigError(f"scene.resolution={c.resolution} is absurdly fine")
+        for k in ("H", "column_length", "obstacle_x", "rho0", "c0_factor", "gamma", "g", "frame_dt"):
+            if not getattr(c, k) > 0:
+                raise ConfigError(f"scene.{k} must be positive, got {getattr(c, k)}")
+        if c.column_length + 1e-9 >= c.obstacle_x - 0.5 * c.obstacle_size[0]:
+            raise ConfigError("the water column overlaps the obstacle")
+
+
+@register("dam_break_3d", DamBreak3DConfig)
+def build(c: DamBreak3DConfig, solver) -> Scene:
+    H = c.H
+    dx = H / c.resolution
+    h = solver.h_over_dx * dx
+    layers = max(3, int(math.ceil(2.0 * h / dx)))
+    Lx, Ly, Lz = c.tank
+    c0 = c.c0_factor * math.sqrt(c.g * H)
+    eos = Tait(rho0=c.rho0, c0=c0, gamma=c.gamma)
+    fluid = lattice((0.0, -0.5 * Ly, 0.0), (c.column_length, 0.5 * Ly, H), dx)
+    walls = tank_walls((0.0, -0.5 * Ly, 0.0), (Lx, 0.5 * Ly, Lz), dx, layers=layers, open_top=True)
+    ox, oy, oz = c.obstacle_size
+    obstacle = lattice((c.obstacle_x - 0.5 * ox, -0.5 * oy, 0.0), (c.obstacle_x + 0.5 * ox, 0.5 * oy, oz), dx)
+    walls = torch.cat([walls, obstacle])
+    check_no_overlap(fluid, walls, dx)
+    p_hydro = c.rho0 * c.g * (H - fluid[:, 2])
+    state = make_state(fluid, eos.density(p_hydro), eos, dx, walls, rho0=c.rho0)
+    g = (0.0, 0.0, -c.g)
+    terms = (Continuity(), PressureGradient(), ArtificialViscosity(alpha=c.alpha),
+             DensityDiffusion(delta=c.delta, c0=c0, rho0=c.rho0, gravity=g), Gravity(g))
+    pad = (layers + 2) * dx
+    domain = Domain((-pad, -0.5 * Ly - pad, -pad), (Lx + pad, 0.5 * Ly + pad, Lz + pad))
+    pts = torch.tensor(list(PROBES.values()), dtype=torch.float64)
+
+    def diagnostics(s, t, kernel, hh):
+        pp = interpolate(s, s.p, pts.to(s.pos), kernel, hh)
+        return {"front_x": float(s.pos[s.ptype == FLUID, 0].max()),
+                **{f"p_{k}": float(v) for k, v in zip(PROBES, pp)}}
+
+    return Scene(name="dam_break_3d", dim=3, dx=dx, domain=domain, state=state, eos=eos, terms=terms,
+                 boundary=AdamiWalls(eos=eos, gravity=g), t_end=c.t_end, frame_dt=c.frame_dt, rho0=c.rho0,
+                 diagnostics=diagnostics, meta={"H": H, "g": c.g, "resolution": c.resolution})
