@@ -27,7 +27,10 @@ class SolverConfig:
     rebuild_every: int = 1  # neighbour list rebuilt every n steps (skin must cover n steps)
     neighbor_safety: float = 1.5  # capacity safety factor at allocation
     max_neighbors: Optional[int] = None  # None: sized from the initial state
-    compile: bool = False  # torch.compile the right-hand side
+    compile: str = "auto"  # torch.compile: auto (on for CUDA, off on CPUs) | true | false
+    compile_scope: str = "rhs"  # rhs (right-hand side + stage update) | step (the whole step)
+    cuda_graphs: Optional[bool] = None  # replay the compiled step as a CUDA graph (None: on when compiled on CUDA)
+    graph_rebuild: bool = True  # capture the neighbour rebuild in a graph too (cuda backend)
 
 
 @dataclass
@@ -63,6 +66,23 @@ class Config:
 
 class ConfigError(ValueError):
     """A config value that cannot run; the message is one line for the user."""
+
+
+def require_positive(c, keys, prefix: str = "scene") -> None:
+    """ConfigError unless every ``c.<key>`` is > 0."""
+    for k in keys:
+        v = getattr(c, k)
+        if not v > 0:
+            raise ConfigError(f"{prefix}.{k} must be positive, got {v}")
+
+
+def require_resolution(c, lo: int, hi: int, key: str = "resolution") -> None:
+    """ConfigError unless ``c.<key>`` is an integer in [lo, hi] (particles across the scene's length)."""
+    v = getattr(c, key)
+    if not isinstance(v, int) or v < lo:
+        raise ConfigError(f"scene.{key} must be an integer >= {lo}, got {v}")
+    if v > hi:
+        raise ConfigError(f"scene.{key}={v} is absurdly fine (over {hi})")
 
 
 def register_configs() -> None:

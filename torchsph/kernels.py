@@ -17,6 +17,15 @@ from dataclasses import dataclass
 import torch
 
 SUPPORT = 2.0  # support radius in units of h, for every kernel in this module
+# Distances within TAIL * h of the support edge count as outside: the kernel there is below
+# 1e-18 of its peak, and keeping it would create subnormal floats, which cost ~100x per operation
+# on x86 CPUs (torch.set_flush_denormal covers only the calling thread, not torch's workers).
+TAIL = 1e-6
+
+
+def _edge(x: torch.Tensor) -> torch.Tensor:
+    """max(x, 0), with values below TAIL set to 0."""
+    return torch.where(x > TAIL, x, torch.zeros_like(x))
 
 
 @dataclass(frozen=True)
@@ -38,22 +47,22 @@ class CubicSpline:
 
     def w(self, r: torch.Tensor, h: float) -> torch.Tensor:
         q = r / h
-        a = (2.0 - q).clamp(min=0.0)
-        b = (1.0 - q).clamp(min=0.0)
+        a = _edge(2.0 - q)
+        b = _edge(1.0 - q)
         # 1/4 (2-q)^3 - (1-q)^3 reproduces the inner branch for q < 1
         return (self.sigma / h**self.dim) * (0.25 * a**3 - b**3)
 
     def dw_dr(self, r: torch.Tensor, h: float) -> torch.Tensor:
         q = r / h
-        a = (2.0 - q).clamp(min=0.0)
-        b = (1.0 - q).clamp(min=0.0)
+        a = _edge(2.0 - q)
+        b = _edge(1.0 - q)
         return (self.sigma / h ** (self.dim + 1)) * (-0.75 * a**2 + 3.0 * b**2)
 
     def grad_factor(self, r: torch.Tensor, h: float) -> torch.Tensor:
         q = r / h
         # f'(q)/q: -3 + 9/4 q on [0,1); -3/4 (2-q)^2 / q on [1,2)
         inner = -3.0 + 2.25 * q
-        outer = -0.75 * (2.0 - q).clamp(min=0.0) ** 2 / q.clamp(min=1.0)
+        outer = -0.75 * _edge(2.0 - q) ** 2 / q.clamp(min=1.0)
         return (self.sigma / h ** (self.dim + 2)) * torch.where(q < 1.0, inner, outer)
 
 
@@ -74,7 +83,7 @@ class WendlandC2:
 
     def w(self, r: torch.Tensor, h: float) -> torch.Tensor:
         q = r / h
-        t = (1.0 - 0.5 * q).clamp(min=0.0)
+        t = _edge(1.0 - 0.5 * q)
         if self.dim == 1:
             return (self.alpha / h) * t**3 * (1.5 * q + 1.0)
         return (self.alpha / h**self.dim) * t**4 * (2.0 * q + 1.0)
@@ -84,7 +93,7 @@ class WendlandC2:
 
     def grad_factor(self, r: torch.Tensor, h: float) -> torch.Tensor:
         q = r / h
-        t = (1.0 - 0.5 * q).clamp(min=0.0)
+        t = _edge(1.0 - 0.5 * q)
         if self.dim == 1:
             return (self.alpha / h**3) * (-3.0) * t**2  # f'(q)/q = -3 (1-q/2)^2
         return (self.alpha / h ** (self.dim + 2)) * (-5.0) * t**3  # f'(q)/q = -5 (1-q/2)^3

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..config import ConfigError
+from ..config import ConfigError, require_positive
 from ..domain import Domain
 from ..eos import Tait
 from ..geometry import lattice, tank_walls
@@ -57,9 +57,7 @@ class DamBreakConfig:
             raise ConfigError(f"scene.H_over_dx={c.H_over_dx} gives fewer than 4 particles over the column height")
         if c.H_over_dx > 4000:
             raise ConfigError(f"scene.H_over_dx={c.H_over_dx} is absurdly fine (over 4000 across H)")
-        for k in ("H", "column_length", "tank_length", "tank_height", "rho0", "c0", "gamma", "frame_dt"):
-            if not getattr(c, k) > 0:
-                raise ConfigError(f"scene.{k} must be positive, got {getattr(c, k)}")
+        require_positive(c, ("H", "column_length", "tank_length", "tank_height", "rho0", "c0", "gamma", "frame_dt"))
         if c.column_length > c.tank_length or c.H > c.tank_height:
             raise ConfigError("the water column does not fit in the tank (fluid and wall would overlap)")
         if c.wall_layers < 1:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..config import ConfigError
+from ..config import ConfigError, require_positive, require_resolution
 from ..domain import Domain
 from ..eos import Tait
 from ..geometry import lattice, tank_walls
@@ -51,13 +51,8 @@ class DamBreak3DConfig:
 
     @staticmethod
     def validate(c) -> None:
-        if not isinstance(c.resolution, int) or c.resolution < 3:
-            raise ConfigError(f"scene.resolution must be an integer >= 3, got {c.resolution}")
-        if c.resolution > 1000:
-            raise ConfigError(f"scene.resolution={c.resolution} is absurdly fine")
-        for k in ("H", "column_length", "obstacle_x", "rho0", "c0_factor", "gamma", "g", "frame_dt"):
-            if not getattr(c, k) > 0:
-                raise ConfigError(f"scene.{k} must be positive, got {getattr(c, k)}")
+        require_resolution(c, 3, 1000)
+        require_positive(c, ("H", "column_length", "obstacle_x", "rho0", "c0_factor", "gamma", "g", "frame_dt"))
         if c.column_length + 1e-9 >= c.obstacle_x - 0.5 * c.obstacle_size[0]:
             raise ConfigError("the water column overlaps the obstacle")
 

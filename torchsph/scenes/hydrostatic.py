@@ -21,7 +21,7 @@ from typing import Optional
 
 import torch
 
-from ..config import ConfigError
+from ..config import ConfigError, require_positive, require_resolution
 from ..domain import Domain
 from ..eos import Tait
 from ..geometry import lattice, tank_walls
@@ -53,13 +53,8 @@ class HydrostaticConfig:
 
     @staticmethod
     def validate(c) -> None:
-        if not isinstance(c.resolution, int) or c.resolution < 4:
-            raise ConfigError(f"scene.resolution must be an integer >= 4, got {c.resolution}")
-        if c.resolution > 4000:
-            raise ConfigError(f"scene.resolution={c.resolution} is absurdly fine")
-        for k in ("H", "width", "rho0", "c0_factor", "gamma", "g", "frame_t_star"):
-            if not getattr(c, k) > 0:
-                raise ConfigError(f"scene.{k} must be positive, got {getattr(c, k)}")
+        require_resolution(c, 4, 4000)
+        require_positive(c, ("H", "width", "rho0", "c0_factor", "gamma", "g", "frame_t_star"))
         if c.alpha < 0 or c.delta < 0 or c.freeboard < 0:
             raise ConfigError("scene.alpha, scene.delta and scene.freeboard must be >= 0")
         if c.t_star_end is not None and not c.t_star_end > 0:

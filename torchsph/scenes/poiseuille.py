@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..config import ConfigError
+from ..config import ConfigError, require_positive, require_resolution
 from ..domain import Domain
 from ..eos import Tait
 from ..exact import poiseuille_startup
@@ -45,13 +45,8 @@ class PoiseuilleConfig:
 
     @staticmethod
     def validate(c) -> None:
-        if not isinstance(c.resolution, int) or c.resolution < 6:
-            raise ConfigError(f"scene.resolution must be an integer >= 6, got {c.resolution}")
-        if c.resolution > 4000:
-            raise ConfigError(f"scene.resolution={c.resolution} is absurdly fine")
-        for k in ("d", "nu", "F", "rho0", "mach", "frame_dt"):
-            if not getattr(c, k) > 0:
-                raise ConfigError(f"scene.{k} must be positive, got {getattr(c, k)}")
+        require_resolution(c, 6, 4000)
+        require_positive(c, ("d", "nu", "F", "rho0", "mach", "frame_dt"))
         if c.columns < 9:
             raise ConfigError("scene.columns must be >= 9 (3 neighbour cells across the periodic length)")
 

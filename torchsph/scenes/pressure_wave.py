@@ -27,7 +27,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from ..config import ConfigError
+from ..config import ConfigError, require_positive
 from ..data import DATA
 from ..domain import Domain
 from ..eos import Polynomial
@@ -107,9 +107,7 @@ class PressureWaveConfig:
             raise ConfigError(f"scene.material.C4 must be positive (pressure rises with deposited energy), got {m.C4}")
         if not (c.dx > 0 and math.isfinite(c.dx)):
             raise ConfigError(f"scene.dx must be a positive number, got {c.dx}")
-        for k in ("L", "sigma", "frame_dt"):
-            if not getattr(c, k) > 0:
-                raise ConfigError(f"scene.{k} must be positive, got {getattr(c, k)}")
+        require_positive(c, ("L", "sigma", "frame_dt"))
         if c.L / c.dx < 10:
             raise ConfigError(f"scene.dx={c.dx} gives fewer than 10 particles across the square")
         if c.L / c.dx > 5000:

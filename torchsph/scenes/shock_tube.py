@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..config import ConfigError
+from ..config import ConfigError, require_positive
 from ..domain import Domain
 from ..eos import IdealGas
 from ..exact import sod_shock_tube
@@ -60,9 +60,7 @@ class ShockTubeConfig:
             raise ConfigError(f"scene.resolution must be an integer >= 50, got {c.resolution}")
         if c.resolution > 10**6:
             raise ConfigError(f"scene.resolution={c.resolution} is absurdly fine")
-        for k in ("rho_l", "p_l", "rho_r", "p_r", "frame_dt"):
-            if not getattr(c, k) > 0:
-                raise ConfigError(f"scene.{k} must be positive, got {getattr(c, k)}")
+        require_positive(c, ("rho_l", "p_l", "rho_r", "p_r", "frame_dt"))
         if not c.gamma > 1:
             raise ConfigError(f"scene.gamma must be > 1, got {c.gamma}")
         if not 0 < c.x0 < 1:

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..config import ConfigError
+from ..config import ConfigError, require_positive, require_resolution
 from ..domain import Domain
 from ..eos import Tait
 from ..exact import taylor_green_2d, taylor_green_decay_rate
@@ -51,13 +51,8 @@ class TaylorGreenConfig:
 
     @staticmethod
     def validate(c) -> None:
-        if not isinstance(c.resolution, int) or c.resolution < 8:
-            raise ConfigError(f"scene.resolution must be an integer >= 8, got {c.resolution}")
-        if c.resolution > 2000:
-            raise ConfigError(f"scene.resolution={c.resolution} is absurdly fine")
-        for k in ("L", "U", "Re", "rho0", "c0", "gamma", "frame_dt"):
-            if not getattr(c, k) > 0:
-                raise ConfigError(f"scene.{k} must be positive, got {getattr(c, k)}")
+        require_resolution(c, 8, 2000)
+        require_positive(c, ("L", "U", "Re", "rho0", "c0", "gamma", "frame_dt"))
         if c.delta < 0 or c.p_background < 0:
             raise ConfigError("scene.delta and scene.p_background must be >= 0")
 
