@@ -47,3 +47,9 @@ def tank_walls(lo, hi, dx: float, layers: int = 3, open_top: bool = True, dtype=
     for a, (l, h) in enumerate(interior):
         inside &= (pts[:, a] > l) & (pts[:, a] < h)
     return pts[~inside]
+
+
+def wall_layers(h: float, dx: float, minimum: int = 3) -> int:
+    """Number of wall layers that gives every fluid particle next to a wall a full kernel support
+    (support 2h), at least ``minimum``."""
+    return max(int(minimum), int(math.ceil(2.0 * h / dx - 1e-9)))

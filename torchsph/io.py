@@ -217,12 +217,6 @@ class TrajectoryWriter:
         write_xdmf(self.path, times, self.n, self.dim, rows=self.capacity)
 
 
-def write_xdmf(self) -> None:
-        with h5py.File(self.path, "r", locking=False) as f:
-            times = f[GROUP]["time"][: self.frames]
-        write_xdmf(self.path, times, self.n, self.dim)
-
-
 def write_xdmf(h5path: Path, times, n: int, dim: int, rows: int | None = None) -> None:
     """XDMF 3 temporal collection pointing into trajectory.h5 (ParaView: open the .xdmf);
     ``rows``: the datasets' length in frames (>= len(times) while a run writes)."""

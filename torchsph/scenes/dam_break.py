@@ -15,12 +15,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import torch
-
 from ..config import ConfigError, require_positive
 from ..domain import Domain
 from ..eos import Tait
-from ..geometry import lattice, tank_walls
+from ..geometry import lattice, tank_walls, wall_layers
 from ..probes import segment_average
 from ..state import FLUID
 from ..terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
@@ -68,7 +66,7 @@ class DamBreakConfig:
 def build(c: DamBreakConfig, solver) -> Scene:
     dx = c.H / c.H_over_dx
     h = solver.h_over_dx * dx
-    layers = max(c.wall_layers, int(math.ceil(2.0 * h / dx)))  # full kernel support inside the wall
+    layers = wall_layers(h, dx, c.wall_layers)
     eos = Tait(rho0=c.rho0, c0=c.c0, gamma=c.gamma)
     fluid = lattice((0.0, 0.0), (c.column_length, c.H), dx)
     walls = tank_walls((0.0, 0.0), (c.tank_length, c.tank_height), dx, layers=layers, open_top=True)

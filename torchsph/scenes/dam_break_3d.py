@@ -21,7 +21,7 @@ import torch
 from ..config import ConfigError, require_positive, require_resolution
 from ..domain import Domain
 from ..eos import Tait
-from ..geometry import lattice, tank_walls
+from ..geometry import lattice, tank_walls, wall_layers
 from ..probes import interpolate
 from ..state import FLUID
 from ..terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
@@ -62,7 +62,7 @@ def build(c: DamBreak3DConfig, solver) -> Scene:
     H = c.H
     dx = H / c.resolution
     h = solver.h_over_dx * dx
-    layers = max(3, int(math.ceil(2.0 * h / dx)))
+    layers = wall_layers(h, dx)
     Lx, Ly, Lz = c.tank
     c0 = c.c0_factor * math.sqrt(c.g * H)
     eos = Tait(rho0=c.rho0, c0=c0, gamma=c.gamma)

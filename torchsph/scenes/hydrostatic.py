@@ -24,7 +24,7 @@ import torch
 from ..config import ConfigError, require_positive, require_resolution
 from ..domain import Domain
 from ..eos import Tait
-from ..geometry import lattice, tank_walls
+from ..geometry import lattice, tank_walls, wall_layers
 from ..probes import interpolate
 from ..state import FLUID
 from ..terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
@@ -66,7 +66,7 @@ def build(c: HydrostaticConfig, solver) -> Scene:
     H, W = c.H, c.width
     dx = H / c.resolution
     h = solver.h_over_dx * dx
-    layers = max(3, int(math.ceil(2.0 * h / dx)))
+    layers = wall_layers(h, dx)
     tscale = math.sqrt(H / c.g)
     t_end = c.t_star_end * tscale if c.t_star_end is not None else c.t_end
     c0 = c.c0_factor * math.sqrt(c.g * H)

@@ -22,7 +22,7 @@ from ..config import ConfigError, require_positive, require_resolution
 from ..domain import Domain
 from ..eos import Tait
 from ..exact import poiseuille_startup
-from ..geometry import lattice
+from ..geometry import lattice, wall_layers
 from ..state import FLUID
 from ..terms import Continuity, Gravity, LaminarViscosity, PressureGradient
 from ..walls import AdamiWalls
@@ -56,7 +56,7 @@ def build(c: PoiseuilleConfig, solver) -> Scene:
     d = c.d
     dx = d / c.resolution
     h = solver.h_over_dx * dx
-    layers = max(3, int(np.ceil(2.0 * h / dx)))
+    layers = wall_layers(h, dx)
     u_max = c.F * d * d / (8.0 * c.nu)
     c0 = u_max / c.mach
     eos = Tait(rho0=c.rho0, c0=c0, gamma=7.0)
