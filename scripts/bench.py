@@ -99,7 +99,7 @@ def record(case, sol, N, steps, wall, **extra):
            "steps": int(steps), "wall_s": round(wall, 4), "ms_per_step": round(1e3 * wall / max(steps, 1), 4),
            "particle_steps_per_s": N * steps / wall, "particle_evals_per_s": sol.stages * N * steps / wall,
            "dtype": str(sol.dtype).replace("torch.", ""), "compiled": sol.compiled, "cuda_graphs": sol.use_graphs,
-           "neighbors": sol.backend, "scope": sol.compile_scope, "rebuild_every": sol.cfg.rebuild_every, "skin_h": sol.cfg.skin, **extra}
+           "neighbors": sol.backend, "interactions": sol.interactions, "scope": sol.compile_scope, "rebuild_every": sol.cfg.rebuild_every, "skin_h": sol.cfg.skin, **extra}
     RECORDS.append(rec)
     if OUTDIR:
         write(OUTDIR[0], sol.device, quiet=True)
@@ -217,37 +217,55 @@ def neighbour_builds(H, device, backends, repeats=20):
 
 @guarded
 def stage_split(H, device, repeats=20, solver_over=None):
-    """Report Table 2 analogue: neighbour list / interactions (3 rhs) / update+control, device time
-    (CUDA events around each part, eager calls of the same compiled pieces, no graphs)."""
+    """Report Table 2 analogue from torch.profiler: device time of every kernel over ``repeats``
+    full steps (compiled, no CUDA graphs, so each kernel is seen), classified by kernel name into
+    neighbour list (hash, sort, cell ranges, rows, reorder gathers under the rebuild range),
+    interactions (the fused wall/rates kernels, or the pair-sum kernels inside the rhs range) and
+    update + control (stage blends, EOS, dt, checks)."""
+    from torch.profiler import ProfilerActivity, profile, record_function
+
     over = dict(solver_over or {})
     over["cuda_graphs"] = False
     sol, scene = make_solver([f"scene.H_over_dx={H}"], device, torch.float32, over)
     r = Runner(sol, max_steps=5).start()
     r.advance_to(1e9)
-    s, nbrs, carry = r.s, r.nbrs, r.carry
+    rhs_fn, search_update = sol.rhs_fn, sol.search.update
 
-    def timeit(fn):
-        for _ in range(3):
-            fn()
-        sync(device)
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            fn()
-        sync(device)
-        return (time.perf_counter() - t0) / repeats
+    def rhs_marked(*a, **k):
+        with record_function("ts_interactions"):
+            return rhs_fn(*a, **k)
 
-    t_nl = timeit(lambda: (sol.search.update(s.pos, nbrs), s.permute(nbrs.order)))
-    t_rhs = timeit(lambda: sol.rhs_fn(s, carry.t, nbrs)) * sol.stages
-    t_stop = torch.tensor(1e9, dtype=torch.float64, device=device)
-    t_core = timeit(lambda: sol._core(s, nbrs, r.ref_pos, carry, t_stop))
-    tot = t_nl + t_core
-    parts = {"neighbour_list": t_nl, "interactions": t_rhs, "update_and_control": max(t_core - t_rhs, 0.0)}
-    rec = {"case": "stage_split", "device": device_name(device), "dim": 2, "particles": scene.state.n, "steps": repeats,
+    def update_marked(*a, **k):
+        with record_function("ts_neighbour_list"):
+            return search_update(*a, **k)
+
+    sol.rhs_fn, sol.search.update = rhs_marked, update_marked
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    r.max_steps = 5 + repeats
+    sync(device)
+    with profile(activities=acts) as prof:
+        r.advance_to(1e9)
+        sync(device)
+    sol.rhs_fn, sol.search.update = rhs_fn, search_update
+    # device time per range: the ranges' own device totals; the rest of the step is update/control
+    tot_key = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    events = prof.key_averages()
+    total = sum(getattr(e, tot_key, 0.0) for e in events if not e.key.startswith("ts_"))
+    ranges = {e.key: getattr(e, "device_time_total" if device.type == "cuda" else "cpu_time_total", 0.0)
+              for e in events if e.key.startswith("ts_")}
+    t_nl = ranges.get("ts_neighbour_list", 0.0)
+    t_int = ranges.get("ts_interactions", 0.0)
+    parts = {"neighbour_list": t_nl, "interactions": t_int, "update_and_control": max(total - t_nl - t_int, 0.0)}
+    steps = r.step_count - 5
+    top = sorted(((getattr(e, tot_key, 0.0), e.key) for e in events if not e.key.startswith("ts_")), reverse=True)[:8]
+    rec = {"case": "stage_split", "device": device_name(device), "dim": 2, "particles": scene.state.n, "steps": steps,
            "wall_s": None, "particle_steps_per_s": None, "particle_evals_per_s": None,
-           "ms": {k: round(1e3 * v, 4) for k, v in parts.items()},
-           "percent": {k: round(100 * v / tot, 1) for k, v in parts.items()}}
+           "interactions": sol.interactions, "source": "torch.profiler device time per step",
+           "ms": {k: round(v / 1e3 / max(steps, 1), 4) for k, v in parts.items()},
+           "percent": {k: round(100 * v / max(total, 1e-30), 1) for k, v in parts.items()},
+           "top_kernels_ms_per_step": {k[:60]: round(v / 1e3 / max(steps, 1), 4) for v, k in top}}
     RECORDS.append(rec)
-    log(f"stage split N={scene.state.n}: {rec['ms']} ms, {rec['percent']} %")
+    log(f"stage split N={scene.state.n}: {rec['ms']} ms/step, {rec['percent']} %, top {rec['top_kernels_ms_per_step']}")
 
 
 # -- output ---------------------------------------------------------------------------------------
@@ -272,6 +290,7 @@ def write(outdir, device, quiet=False):
         notes = {k: v for k, v in r.items() if k in ("setup_s", "front_err_over_H", "front_err_over_dx",
                                                        "gpu_bytes_per_particle", "H_over_dx", "resolution", "dtype",
                                                        "rebuild_every", "skin_h", "cuda_graphs", "compiled", "scope",
+                                                       "interactions", "neighbors",
                                                        "report_wall_s")}
         lines.append(f"| {r['case']} | {r['particles']} | {r['steps']} | {r['wall_s']:.3f} | {r['ms_per_step']:.3f} | "
                      f"{r['particle_steps_per_s']:.3g} | {r['particle_evals_per_s']:.3g} | {notes} |")
@@ -280,7 +299,9 @@ def write(outdir, device, quiet=False):
             lines.append(f"\nNeighbour build, N = {r['particles']}: ms per full rebuild {r['ms_per_build']}; "
                          + ", ".join(f"{k} = {v}" for k, v in r.items() if k.startswith("speedup")))
         if r["case"] == "stage_split":
-            lines.append(f"\nStage split (Table 2 analogue), N = {r['particles']}: ms {r['ms']}, percent {r['percent']}")
+            lines.append(f"\nStage split (Table 2 analogue, torch.profiler device time), N = {r['particles']}, "
+                         f"{r.get('interactions')}: ms/step {r['ms']}, percent {r['percent']}; "
+                         f"top kernels ms/step {r.get('top_kernels_ms_per_step')}")
     if ERRORS:
         lines += ["", "Errors:"] + [f"- {e}" for e in ERRORS]
     open(os.path.join(outdir, "benchmarks.md"), "w").write("\n".join(lines) + "\n")
@@ -293,7 +314,7 @@ def main():
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--quick", action="store_true", help="small sizes only (CPU checks)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs"))
-    ap.add_argument("--only", default="", help="comma list: steps,front,case3,large,3d,pw,nbrs,split,cpu")
+    ap.add_argument("--only", default="", help="comma list: steps,variants,front,case3,large,3d,pw,nbrs,split")
     ap.add_argument("--rebuild-every", type=int, default=1)
     ap.add_argument("--skin", type=float, default=0.1)
     a = ap.parse_args()
@@ -307,9 +328,13 @@ def main():
         for H, n in small:
             if want("steps"):
                 dam_break_steps(H, dev, n, {**over, "compile": False}, tag=" eager")
-                dam_break_steps(H, dev, n, {**over, "compile": True}, tag=" compiled")
+                dam_break_steps(H, dev, n, {**over, "compile": False, "interactions": "pairs", "neighbors": "torch"},
+                                tag=" eager pairs+torch-nbrs")
+                dam_break_steps(H, dev, n, {**over, "compile": True, "interactions": "pairs"}, tag=" compiled pairs")
         if want("nbrs"):
-            neighbour_builds(30 if a.quick else 100, dev, ["torch", "torch_cluster"], repeats=5)
+            neighbour_builds(30 if a.quick else 100, dev, ["torch", "cpp", "torch_cluster"], repeats=5)
+        if want("split"):
+            stage_split(30 if a.quick else 100, dev, repeats=5, solver_over={**over, "compile": False})
         if want("front") and not a.quick:
             dam_break_front(20, dev, {"compile": False})
         write(a.out, dev)
@@ -321,8 +346,11 @@ def main():
     if want("steps"):
         for H, n in [(49, 2000), (100, 2000), (199, 2000), (700, 300), (1400, 100)]:
             dam_break_steps(H, dev, n, gover, mem=True)
+    if want("large"):
+        dam_break_steps(2236, dev, 30, gover, mem=True)  # ~1e7 particles: the linearity goal's top end
     if want("variants"):
         for H, n in [(199, 2000), (700, 300)]:
+            dam_break_steps(H, dev, n, {**gover, "interactions": "pairs"}, tag=" pairs")
             dam_break_steps(H, dev, n, {**gover, "rebuild_every": 10, "skin": 0.5}, tag=" reuse10")
             dam_break_steps(H, dev, n, {**over, "compile": True, "cuda_graphs": False}, tag=" no-graphs")
             dam_break_steps(H, dev, n // 4, {**over, "compile": False, "cuda_graphs": False}, tag=" eager")
@@ -337,7 +365,7 @@ def main():
         for H in (49, 100, 199):
             dam_break_front(H, dev, gover)
     if want("3d"):
-        dam_break_3d_steps(46, dev, 100, gover)
+        dam_break_3d_steps(55, dev, 100, gover)
     if want("pw"):
         pressure_wave_steps(dev, 1200, gover)
     if want("split"):

@@ -21,12 +21,13 @@ class SolverConfig:
     force_cfl: float = 0.25  # dt <= force_cfl * sqrt(h / |a|_max)
     viscous_cfl: float = 0.125  # dt <= viscous_cfl * h^2 / nu (scenes with a physical viscosity)
     dt: Optional[float] = None  # fixed time step (s); None: adaptive
-    neighbors: str = "auto"  # auto (cuda on GPUs, torch on CPUs) | torch | cuda | torch_cluster
+    neighbors: str = "auto"  # auto (cuda on GPUs, cpp on CPUs) | torch | cpp | cuda | torch_cluster
     cell_hash: str = "linear"  # linear | morton
     skin: float = 0.1  # neighbour-list skin, in units of h (the list is reused over RK stages)
     rebuild_every: int = 1  # neighbour list rebuilt every n steps (skin must cover n steps)
     neighbor_safety: float = 1.5  # capacity safety factor at allocation
     max_neighbors: Optional[int] = None  # None: sized from the initial state
+    interactions: str = "auto"  # auto (fused where the scene's terms allow) | fused | pairs (torchsph.fused)
     compile: str = "auto"  # torch.compile: auto (on for CUDA, off on CPUs) | true | false
     compile_scope: str = "rhs"  # rhs (right-hand side + stage update) | step (the whole step)
     cuda_graphs: Optional[bool] = None  # replay the compiled step as a CUDA graph (None: on when compiled on CUDA)

@@ -118,7 +118,9 @@ def _cuda_backend(search, pos: torch.Tensor, K: int, S: int):
 
 
 def _cpu_kernel_backend(search, pos: torch.Tensor, K: int, S: int):
-    """The CUDA kernels' code compiled for the CPU (tests of the kernel logic without a GPU)."""
+    """The CUDA kernels' code compiled for the CPU: the "cpp" backend (CPU tensors)."""
+    if pos.is_cuda:
+        raise ValueError("the 'cpp' neighbour backend needs CPU tensors; use 'cuda' on GPUs")
     return cell_list(pos, search.grid, search.domain.length, search.cutoff, K, S, op=load(cpu_only=True))
 
 
@@ -128,4 +130,10 @@ def register() -> None:
     register_backend("cuda", _cuda_backend)
 
 
-__all__ = ["build_directory", "load", "cell_list", "register"]
+def register_cpp() -> None:
+    """Build/load the CPU build and register the "cpp" backend; RuntimeError when impossible."""
+    load(cpu_only=True)
+    register_backend("cpp", _cpu_kernel_backend)
+
+
+__all__ = ["build_directory", "load", "cell_list", "register", "register_cpp"]

@@ -269,6 +269,10 @@ def get_backend(name: str):
         from . import cuda_ext  # registers "cuda"; raises a clear error when it cannot be built
 
         cuda_ext.register()
+    if name == "cpp" and name not in _BACKENDS:
+        from . import cuda_ext  # the same kernels compiled as C++ for CPU tensors
+
+        cuda_ext.register_cpp()
     if name == "torch_cluster":
         try:
             import torch_cluster  # noqa: F401
@@ -276,7 +280,7 @@ def get_backend(name: str):
             raise RuntimeError("solver.neighbors=torch_cluster needs the torch-cluster package "
                                "(pip install torch-cluster; it builds from source)") from err
     if name not in _BACKENDS:
-        raise ValueError(f"unknown neighbour backend {name!r}; choose one of {sorted(set(_BACKENDS) | {'cuda'})}")
+        raise ValueError(f"unknown neighbour backend {name!r}; choose one of {sorted(set(_BACKENDS) | {'cuda', 'cpp'})}")
     return _BACKENDS[name]
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time as _time
+import warnings
 from dataclasses import dataclass, fields
 
 import torch
@@ -55,8 +56,20 @@ class Carry:
 
 
 def resolve_backend(name: str, device: torch.device) -> str:
+    """solver.neighbors=auto: the "cuda" extension on GPUs; on CPUs its kernels compiled as C++
+    ("cpp", ~16x faster than the pure-torch backend), or "torch" with a warning when that cannot
+    be built (no compiler)."""
     if name == "auto":
-        return "cuda" if device.type == "cuda" else "torch"
+        if device.type == "cuda":
+            return "cuda"
+        from .neighbors import get_backend
+
+        try:
+            get_backend("cpp")
+            return "cpp"
+        except RuntimeError as err:
+            warnings.warn(f"{err} Using solver.neighbors=torch.", RuntimeWarning, stacklevel=2)
+            return "torch"
     return name
 
 
@@ -287,6 +300,11 @@ class Solver:
         self.graph_rebuild = self.use_graphs and self.backend == "cuda" and \
             bool(getattr(solver_cfg, "graph_rebuild", True))
         self._consts = {}
+        from .fused import resolve as resolve_fused
+
+        self.fused, self._fused_ops = resolve_fused(str(getattr(solver_cfg, "interactions", "pairs")), scene,
+                                                    solver_cfg.kernel, self.h, self.device)
+        self.interactions = "fused" if self.fused is not None else "pairs"
         self.rhs_fn = self._rhs
         self._advance = self.advance
         self._wrap = self.scene.domain.wrap
@@ -329,6 +347,8 @@ class Solver:
 
     # -- physics ------------------------------------------------------------------------------
     def _rhs(self, s: ParticleState, t, nbrs):
+        if self.fused is not None:
+            return self.fused(s, nbrs, self._fused_ops)
         pr = make_pairs(s.pos, nbrs, self.kernel, self.h, self.scene.domain)
         if self.scene.boundary is not None:
             s = self.scene.boundary(s, pr)

@@ -33,6 +33,11 @@ class AdamiWalls:
         num = pr.pair_sum(wf * (pr.gather(s.p) + rho_j * (pr.r_ij * g).sum(-1)))
         den = pr.pair_sum(wf)
         p_w = torch.where(den > 0, num / den.clamp(min=torch.finfo(den.dtype).tiny), 0.0)
+        return self.finish(s, p_w)
+
+    def finish(self, s: ParticleState, p_w: torch.Tensor) -> ParticleState:
+        """Set the wall rows of ``s`` from the extrapolated pressure ``p_w`` (N,): p (clamped at 0
+        with ``clamp_negative``), rho = EOS^-1(p), c = EOS c(rho). Fluid rows are kept."""
         if self.clamp_negative:
             p_w = p_w.clamp(min=0.0)
         wall = s.ptype == SOLID_WALL

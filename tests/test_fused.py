@@ -1,0 +1,132 @@
+"""The fused interaction kernel (solver.interactions=fused, its CPU build) against the pair-sum path."""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from torchsph.app import build_scene, compose
+from torchsph.fused import FusedWCSPH, UnsupportedScene, load
+from torchsph.runner import Runner, Solver
+from torchsph.terms import ArtificialViscosity, Continuity, DensityDiffusion, PressureGradient
+
+TOL = {torch.float64: 1e-12, torch.float32: 2e-5}
+
+
+def _solver(ov, mode, dtype=torch.float64, kernel="wendland_c2", scene=None, **over):
+    cfg = compose(ov)
+    scene = build_scene(cfg) if scene is None else scene
+    sc = OmegaConf.to_object(cfg.solver)
+    sc.interactions, sc.kernel = mode, kernel
+    sc.compile = over.pop("compile", False)
+    for k, v in over.items():
+        setattr(sc, k, v)
+    return Solver(scene, sc, "cpu", dtype)
+
+
+def _perturbed(sol, seed=0):
+    s = sol.initial_state()
+    g = torch.Generator().manual_seed(seed)
+    dt = s.rho.dtype
+    s = s.replace(vel=s.vel + 0.3 * torch.randn(s.vel.shape, generator=g, dtype=dt),
+                  rho=s.rho * (1 + 0.01 * torch.randn(s.rho.shape, generator=g, dtype=dt)))
+    s = s.replace(p=sol.scene.eos.pressure(s.rho, s.e), cs=sol.scene.eos.sound_speed(s.rho, s.e))
+    nb = sol.allocate(s)
+    return s.permute(nb.order), nb
+
+
+def _rel(x, y):
+    return float((x - y).abs().max() / y.abs().max())
+
+
+def _compare(pa, fu, dtype, seed=0):
+    s, nb = _perturbed(pa, seed)
+    t = torch.zeros((), dtype=torch.float64)
+    sa, ra = pa._rhs(s, t, nb)
+    sb, rb = fu._rhs(s, t, nb)
+    assert _rel(sb.p, sa.p) <= TOL[dtype]
+    assert _rel(sb.rho, sa.rho) <= TOL[dtype]
+    fl = s.ptype == 0  # wall rows: zero rates in the fused kernel (walls are fixed; never used)
+    assert _rel(rb.drho_dt[fl], ra.drho_dt[fl]) <= TOL[dtype]
+    assert _rel(rb.dv_dt[fl], ra.dv_dt[fl]) <= TOL[dtype]
+    assert not rb.drho_dt[~fl].any()
+
+
+@pytest.mark.parametrize("ov", [["scene.H_over_dx=10"], ["scene=hydrostatic", "scene.resolution=8"],
+                                ["scene=dam_break_3d", "scene.resolution=3"]], ids=["dam_break", "hydrostatic", "3d"])
+@pytest.mark.parametrize("kernel", ["wendland_c2", "cubic_spline"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+def test_rates_match_pair_path(ov, kernel, dtype):
+    pa, fu = _solver(ov, "pairs", dtype, kernel), _solver(ov, "fused", dtype, kernel)
+    assert pa.fused is None and fu.fused is not None
+    _compare(pa, fu, dtype)
+
+
+def test_periodic_minimum_image_and_wall_viscosity():
+    """A periodic box (Taylor-Green geometry) with Continuity, pressure, AV on walls too, and
+    density diffusion without gravity: every flag path of the kernel."""
+    base = build_scene(compose(["scene=taylor_green", "scene.resolution=12"]))
+    eos = base.eos
+    terms = (Continuity(), PressureGradient(), ArtificialViscosity(alpha=0.5, beta=1.0, walls=True),
+             DensityDiffusion(delta=0.1, c0=eos.c0, rho0=base.rho0))
+    scene = dataclasses.replace(base, terms=terms, boundary=None)
+    ov = ["scene=taylor_green", "scene.resolution=12"]
+    pa = _solver(ov, "pairs", scene=scene)
+    fu = _solver(ov, "fused", scene=scene)
+    assert fu.fused.periodic == (1, 1) and fu.fused.walls is None
+    _compare(pa, fu, torch.float64, seed=3)
+
+
+def test_short_run_matches_pair_path():
+    a = Runner(_solver(["scene.H_over_dx=10"], "pairs"), max_steps=15).start().advance_to(1e9)
+    b = Runner(_solver(["scene.H_over_dx=10"], "fused"), max_steps=15).start().advance_to(1e9)
+    sa, sb = a.frame_state(), b.frame_state()
+    assert a.step_count == b.step_count == 15
+    torch.testing.assert_close(sb.pos, sa.pos, rtol=0, atol=1e-10)
+    torch.testing.assert_close(sb.rho, sa.rho, rtol=1e-11, atol=0)
+
+
+def test_compiled_fused_step_matches_eager():
+    a = Runner(_solver(["scene.H_over_dx=8"], "fused"), max_steps=4).start().advance_to(1e9)
+    b = Runner(_solver(["scene.H_over_dx=8"], "fused", compile=True), max_steps=4).start().advance_to(1e9)
+    torch.testing.assert_close(b.frame_state().pos, a.frame_state().pos, rtol=0, atol=1e-12)
+
+
+def test_unsupported_scene():
+    ov = ["scene=taylor_green", "scene.resolution=12"]  # LaminarViscosity
+    with pytest.raises(UnsupportedScene, match="LaminarViscosity"):
+        _solver(ov, "fused")
+    assert _solver(ov, "auto").interactions == "pairs"
+    assert _solver(["scene.H_over_dx=8"], "auto").interactions == "fused"
+    with pytest.raises(ValueError, match="interactions"):
+        _solver(["scene.H_over_dx=8"], "bogus")
+    with pytest.raises(UnsupportedScene, match="kernels"):
+        FusedWCSPH.from_scene(build_scene(compose(["scene.H_over_dx=8"])), "gaussian", 0.1)
+
+
+def test_opcheck():
+    ops = load(cuda=False)
+    sol = _solver(["scene.H_over_dx=6"], "fused")
+    s, nb = _perturbed(sol)
+    f = sol.fused
+    args = (s.pos, s.vel, s.rho, s.p, s.cs, s.m, s.ptype, nb.idx, list(f.box), list(f.periodic), f.kernel, f.h,
+            f.flags, f.alpha, f.beta, 0.01, f.delta, f.c0, f.rho0, list(f.dd_gravity))
+    torch.library.opcheck(ops.wcsph_rates.default, args, test_utils=("test_schema", "test_faketensor"))
+    torch.library.opcheck(ops.adami_wall_pressure.default,
+                          (s.pos, s.rho, s.p, s.ptype, nb.idx, list(f.box), list(f.periodic), f.kernel, f.h,
+                           [0.0, -9.81]), test_utils=("test_schema", "test_faketensor"))
+
+
+def test_bad_inputs_raise():
+    ops = load(cuda=False)
+    sol = _solver(["scene.H_over_dx=6"], "fused")
+    s, nb = _perturbed(sol)
+    f = sol.fused
+    with pytest.raises(RuntimeError, match="dtype"):
+        ops.wcsph_rates(s.pos, s.vel.float(), s.rho, s.p, s.cs, s.m, s.ptype, nb.idx, list(f.box), list(f.periodic),
+                        f.kernel, f.h, f.flags, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, [0.0, 0.0])
+    with pytest.raises(RuntimeError, match="kernel"):
+        ops.wcsph_rates(s.pos, s.vel, s.rho, s.p, s.cs, s.m, s.ptype, nb.idx, list(f.box), list(f.periodic),
+                        7, f.h, f.flags, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, [0.0, 0.0])
