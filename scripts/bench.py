@@ -344,25 +344,27 @@ def main():
         for H in (199, 700, 1400):
             neighbour_builds(H, dev, ["torch", "cuda", "torch_cluster"])
     if want("steps"):
-        for H, n in [(49, 2000), (100, 2000), (199, 2000), (700, 300), (1400, 100)]:
+        for H, n in [(49, 2000), (199, 2000), (700, 300), (1400, 100)]:
             dam_break_steps(H, dev, n, gover, mem=True)
     if want("large"):
         dam_break_steps(2236, dev, 30, gover, mem=True)  # ~1e7 particles: the linearity goal's top end
     if want("variants"):
-        for H, n in [(199, 2000), (700, 300)]:
+        for H, n in [(199, 2000), (700, 300)]:  # the pair path: the baseline of the fused kernel, same card
             dam_break_steps(H, dev, n, {**gover, "interactions": "pairs"}, tag=" pairs")
+    if want("variants_more"):
+        for H, n in [(199, 2000), (700, 300)]:
             dam_break_steps(H, dev, n, {**gover, "rebuild_every": 10, "skin": 0.5}, tag=" reuse10")
             dam_break_steps(H, dev, n, {**over, "compile": True, "cuda_graphs": False}, tag=" no-graphs")
             dam_break_steps(H, dev, n // 4, {**over, "compile": False, "cuda_graphs": False}, tag=" eager")
     if want("case3"):
-        for re_, skin, scope in ((1, 0.1, "rhs"), (10, 0.5, "rhs"), (10, 0.5, "step")):
+        for re_, skin, scope in ((1, 0.1, "rhs"), (10, 0.5, "rhs")):
             rec = dam_break_steps(199, dev, 40000, {**gover, "rebuild_every": re_, "skin": skin,
                                                     "compile_scope": scope},
                                   tag=f" Case3 (Table1) re{re_} {scope}")
             if rec:
                 rec["report_wall_s"] = 514.0
     if want("front"):
-        for H in (49, 100, 199):
+        for H in (100, 199):
             dam_break_front(H, dev, gover)
     if want("3d"):
         dam_break_3d_steps(55, dev, 100, gover)
@@ -371,6 +373,7 @@ def main():
     if want("split"):
         for H in (199, 700):
             stage_split(H, dev, solver_over={**over, "compile": True})
+            stage_split(H, dev, solver_over={**over, "compile": True, "interactions": "pairs"})
     write(a.out, dev)
 
 

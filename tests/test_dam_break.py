@@ -92,3 +92,13 @@ def test_cli_writes_all_files(tmp_path):
         for k in ("dx", "h", "dim", "scene", "config", "git_commit", "version"):
             assert k in f.attrs
     assert "frame0" in (out / "trajectory.xdmf").read_text()
+
+
+def test_open_top_leaves_room_for_spray():
+    """The run-up jet can rise above the walls of the open tank (H/dx = 80: above 3 H at t* = 4.35)
+    and falls back; only particles far above the walls count as lost."""
+    from torchsph.app import build_scene
+
+    scene = build_scene(compose(["scene.H_over_dx=8"]))
+    assert scene.domain.hi[1] >= 2 * 3.0
+    assert scene.domain.hi[0] < 5.366 + 1.0  # the sides stay tight around the walls

@@ -80,7 +80,8 @@ def test_sod_shock_tube(tmp_path):
     res = _run(tmp_path, ["scene=shock_tube", "run=shock_tube", "scene.resolution=400"])
     for k in ("err_head_h", "err_contact_h", "err_shock_h"):
         assert _last(res, k) < 2.0, k
-    assert _last(res, "osc") < 0.15  # 400/m (h = 0.026 m): ~10 %; 1600/m: ~6 %
+    assert _last(res, "osc") < 0.05  # plateaus, 400/m (h = 0.026 m): 3.7 % (goal 5 %)
+    assert _last(res, "fan_dev") < 0.12  # kink rounding in the fan: 9.4 % at 400/m, 7.7 % at 800/m
     assert _last(res, "rho_l1") < 0.05
 
 

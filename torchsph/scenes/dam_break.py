@@ -82,7 +82,9 @@ def build(c: DamBreakConfig, solver) -> Scene:
         Gravity(g),
     )
     pad = (layers + 2) * dx
-    domain = Domain((-pad, -pad), (c.tank_length + pad, c.tank_height + pad))
+    # open top: spray from the run-up jet may rise above the walls (at H/dx = 80 it passes 3 H at
+    # t* = 4.35) and falls back; the domain box (cell grid, LOST check) extends to twice the wall height
+    domain = Domain((-pad, -pad), (c.tank_length + pad, 2.0 * c.tank_height + pad))
     L, H = c.tank_length, c.H
 
     def diagnostics(s, t, kernel, h):

@@ -78,7 +78,8 @@ def build(c: DamBreak3DConfig, solver) -> Scene:
     terms = (Continuity(), PressureGradient(), ArtificialViscosity(alpha=c.alpha),
              DensityDiffusion(delta=c.delta, c0=c0, rho0=c.rho0, gravity=g), Gravity(g))
     pad = (layers + 2) * dx
-    domain = Domain((-pad, -0.5 * Ly - pad, -pad), (Lx + pad, 0.5 * Ly + pad, Lz + pad))
+    # open top: spray may rise above the walls and fall back (see dam_break.py)
+    domain = Domain((-pad, -0.5 * Ly - pad, -pad), (Lx + pad, 0.5 * Ly + pad, 2.0 * Lz + pad))
     pts = torch.tensor(list(PROBES.values()), dtype=torch.float64)
 
     def diagnostics(s, t, kernel, hh):

@@ -15,8 +15,10 @@ InternalEnergy (with the same AV heating), ArtificialConductivity (Price 2008, a
 Diagnostics (at each frame): positions (m) of the rarefaction head, the contact and the shock
 measured from the SPH profile (``x_head``, ``x_contact``, ``x_shock``, level crossings, see
 ``_wave_positions``), their errors in units of h against the same crossings of the exact profile
-(``err_head_h`` ...), and ``osc`` = the largest overshoot of the density
-and velocity profiles beyond the exact range of values in the plateaus, relative to the jump.
+(``err_head_h`` ...), ``osc`` = the largest deviation of u, rho, p from the exact constant
+states (the four plateaus, 3 h away from every wave front), relative to the jump: the spurious
+oscillation; ``fan_dev`` = the same inside the rarefaction fan (the rounding of its kinks over a
+few h, reported apart: smoothing, not oscillation).
 
 Run config: the density leaves the default bounds 0.5..2 rho0, so this scene's config selects
 ``run: shock_tube`` (density_bounds 0.05..20).
@@ -144,7 +146,8 @@ def build(c: ShockTubeConfig, solver) -> Scene:
         ex = sod_shock_tube(xs, max(tt, 1e-12), c.x0, left_s, right_s, c.gamma)
         out = {}
         if tt <= 0:
-            for k in ("x_head", "x_contact", "x_shock", "err_head_h", "err_contact_h", "err_shock_h", "osc", "rho_l1"):
+            for k in ("x_head", "x_contact", "x_shock", "err_head_h", "err_contact_h", "err_shock_h", "osc", "fan_dev",
+                      "rho_l1"):
                 out[k] = 0.0
             return out
         got = _wave_positions(xs, r, u, pp, ex)
@@ -155,14 +158,23 @@ def build(c: ShockTubeConfig, solver) -> Scene:
             out[f"x_{k}"] = got[k]
         for k in ("head", "contact", "shock"):
             out[f"err_{k}_h"] = abs(got[k] - exact[k]) / hh
-        # overshoots beyond the exact plateau values, away (2h) from the wave fronts
+        # spurious oscillation: deviation from the exact constant states (the four plateaus), 3 h
+        # away from the wave fronts; the rounding of the fan's kinks (monotone smoothing over ~h,
+        # not an oscillation) is reported apart as ``fan_dev``
+        pos = ex.positions
         far = np.ones_like(xs, dtype=bool)
         for k in ("left_head", "left_tail", "contact", "right_shock"):
-            far &= np.abs(xs - ex.positions[k]) > 3 * hh
-        osc = 0.0
+            far &= np.abs(xs - pos[k]) > 3 * hh
+        fan = (xs > pos["left_head"]) & (xs < pos["left_tail"])
+        osc, fan_dev = 0.0, 0.0
         for a, b, jump in ((u, ex.u, ex.u_star), (r, ex.rho, c.rho_l - c.rho_r), (pp, ex.p, c.p_l - c.p_r)):
-            osc = max(osc, float(np.abs(a - b)[far].max() / jump))
+            dev = np.abs(a - b) / jump
+            if (far & ~fan).any():
+                osc = max(osc, float(dev[far & ~fan].max()))
+            if (far & fan).any():
+                fan_dev = max(fan_dev, float(dev[far & fan].max()))
         out["osc"] = osc
+        out["fan_dev"] = fan_dev
         out["rho_l1"] = float(np.abs(r - ex.rho)[(xs > 0.1) & (xs < 0.95)].mean())
         return out
 
