@@ -340,12 +340,16 @@ def main():
         write(a.out, dev)
         return
     gover = {**over, "compile": True, "cuda_graphs": True}
-    if want("nbrs"):
-        for H in (199, 700, 1400):
-            neighbour_builds(H, dev, ["torch", "cuda", "torch_cluster"])
     if want("steps"):
         for H, n in [(49, 2000), (199, 2000), (700, 300), (1400, 100)]:
             dam_break_steps(H, dev, n, gover, mem=True)
+    if want("case3"):
+        for re_, skin, scope in ((1, 0.1, "rhs"), (10, 0.5, "rhs")):
+            rec = dam_break_steps(199, dev, 40000, {**gover, "rebuild_every": re_, "skin": skin,
+                                                    "compile_scope": scope},
+                                  tag=f" Case3 (Table1) re{re_} {scope}")
+            if rec:
+                rec["report_wall_s"] = 514.0
     if want("large"):
         dam_break_steps(2236, dev, 30, gover, mem=True)  # ~1e7 particles: the linearity goal's top end
     if want("variants"):
@@ -356,13 +360,6 @@ def main():
             dam_break_steps(H, dev, n, {**gover, "rebuild_every": 10, "skin": 0.5}, tag=" reuse10")
             dam_break_steps(H, dev, n, {**over, "compile": True, "cuda_graphs": False}, tag=" no-graphs")
             dam_break_steps(H, dev, n // 4, {**over, "compile": False, "cuda_graphs": False}, tag=" eager")
-    if want("case3"):
-        for re_, skin, scope in ((1, 0.1, "rhs"), (10, 0.5, "rhs")):
-            rec = dam_break_steps(199, dev, 40000, {**gover, "rebuild_every": re_, "skin": skin,
-                                                    "compile_scope": scope},
-                                  tag=f" Case3 (Table1) re{re_} {scope}")
-            if rec:
-                rec["report_wall_s"] = 514.0
     if want("front"):
         for H in (100, 199):
             dam_break_front(H, dev, gover)
@@ -370,6 +367,9 @@ def main():
         dam_break_3d_steps(55, dev, 100, gover)
     if want("pw"):
         pressure_wave_steps(dev, 1200, gover)
+    if want("nbrs"):
+        for H in (199, 700, 1400):
+            neighbour_builds(H, dev, ["torch", "cuda", "torch_cluster"])
     if want("split"):
         for H in (199, 700):
             stage_split(H, dev, solver_over={**over, "compile": True})

@@ -9,7 +9,7 @@ log() { echo "[$(date +%T)] $*"; }
 step() { local name=$1 tmo=$2; shift 2; log "START $name"; timeout "$tmo" "$@" > "$OUT/$name.log" 2>&1; echo "rc=$?" >> "$OUT/$name.log"; log "END $name $(tail -1 $OUT/$name.log)"; }
 nvidia-smi --query-gpu=name,memory.total --format=csv > "$OUT/gpu.txt"
 step check_fused 150 python scripts/gpu_check_fused.py --out "$OUT"
-step bench 270 python scripts/bench.py --device cuda --out "$OUT" --only ${BENCH_ONLY:-steps,case3,large,variants,pw,3d,front,split,nbrs}
+step bench 300 python scripts/bench.py --device cuda --out "$OUT" --only ${BENCH_ONLY:-steps,case3,large,variants,pw,3d,front,split,nbrs}
 step vdb3d 75 python scripts/validate_dam_break_3d.py --device cuda --resolutions 20 --outdir /tmp/v3d --report "$OUT/validation_dam_break_3d"
 cp /tmp/v3d/res20/diagnostics.csv "$OUT/v3d_res20_diagnostics.csv" 2>/dev/null
 step tg100 45 python -m torchsph scene=taylor_green scene.resolution=100 device=cuda dtype=float64 output.dir=/tmp/tg/r100 output.trajectory=false output.plots=false output.progress=false
