@@ -314,7 +314,7 @@ def main():
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--quick", action="store_true", help="small sizes only (CPU checks)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs"))
-    ap.add_argument("--only", default="", help="comma list: steps,variants,front,case3,large,3d,pw,nbrs,split")
+    ap.add_argument("--only", default="", help="comma list: steps,variants,front,case3,large,3d,pw,nbrs,split (m1: only 1M fused+pairs)")
     ap.add_argument("--rebuild-every", type=int, default=1)
     ap.add_argument("--skin", type=float, default=0.1)
     a = ap.parse_args()
@@ -340,6 +340,9 @@ def main():
         write(a.out, dev)
         return
     gover = {**over, "compile": True, "cuda_graphs": True}
+    if "m1" in only:  # the quickest informative pair: 1M particles, fused and pair path
+        dam_break_steps(700, dev, 300, gover, mem=True)
+        dam_break_steps(700, dev, 300, {**gover, "interactions": "pairs"}, tag=" pairs")
     if want("steps"):
         for H, n in [(49, 2000), (199, 2000), (700, 300), (1400, 100)]:
             dam_break_steps(H, dev, n, gover, mem=True)
