@@ -1,8 +1,8 @@
-"""The "cuda" neighbour backend (torchsph.cuda_ext) against the pure-torch backend.
+"""The neighbour extension (torchsph.cuda_ext) against the pure-torch backend.
 
-Needs a CUDA device (skipped cleanly otherwise). The same comparisons can run on the CPU build of
-the kernel code (the .cu compiled as C++, no GPU needed) with TORCHSPH_TEST_CPU_EXT=1; it takes
-a C++ compiler and about half a minute to build.
+Runs on the CPU build of the kernel code (the .cu compiled as C++: the "cpp" backend, default on
+CPUs) always, and on the "cuda" backend where a CUDA device exists. TORCHSPH_TEST_CPU_EXT=0 skips
+the CPU build (it needs a C++ compiler and ~30 s to build).
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from torchsph.domain import Domain
 from torchsph.neighbors import NeighborList, NeighborSearch, register_backend
 
 HAS_CUDA = torch.cuda.is_available() and torch.version.cuda is not None
-CPU_EXT = os.environ.get("TORCHSPH_TEST_CPU_EXT", "") not in ("", "0")
+CPU_EXT = os.environ.get("TORCHSPH_TEST_CPU_EXT", "1") != "0"
 
 TARGETS = []
 if HAS_CUDA:
@@ -25,7 +25,7 @@ if HAS_CUDA:
 if CPU_EXT:
     TARGETS.append(pytest.param("cpu", id="cpu-kernel"))
 if not TARGETS:
-    pytest.skip("needs a CUDA device (or TORCHSPH_TEST_CPU_EXT=1 for the CPU build of the kernels)",
+    pytest.skip("needs a CUDA device (or TORCHSPH_TEST_CPU_EXT unset / 1 for the CPU build of the kernels)",
                 allow_module_level=True)
 
 

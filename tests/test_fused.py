@@ -130,3 +130,8 @@ def test_bad_inputs_raise():
     with pytest.raises(RuntimeError, match="kernel"):
         ops.wcsph_rates(s.pos, s.vel, s.rho, s.p, s.cs, s.m, s.ptype, nb.idx, list(f.box), list(f.periodic),
                         7, f.h, f.flags, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, [0.0, 0.0])
+
+
+def test_auto_picks_the_cpp_neighbour_backend_on_cpus():
+    sol = _solver(["scene.H_over_dx=8"], "auto")
+    assert sol.backend == "cpp" and sol.interactions == "fused"
