@@ -83,6 +83,20 @@ def frame_times(t_end: float, frame_dt: float) -> list[float]:
     return times
 
 
+def _write_summary(outdir: Path, solver, runner, wall: float, n: int, n_fluid: int) -> None:
+    """run_summary.json: the resolved execution path and the loop's wall time (s), for speed tables."""
+    import json
+
+    from .io import atomic_write_text
+
+    dev = solver.device
+    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"cpu x{torch.get_num_threads()} threads"
+    atomic_write_text(outdir / "run_summary.json", json.dumps({
+        "wall_s": wall, "steps": runner.step_count, "particles": n, "fluid_particles": n_fluid,
+        "interactions": solver.interactions, "neighbors": solver.backend, "compiled": solver.compiled,
+        "cuda_graphs": solver.use_graphs, "device_name": name, "torch": torch.__version__}, indent=1))
+
+
 def run(cfg, outdir, progress: bool | None = None) -> RunResult:
     """Run the scene of ``cfg``, writing every output file into ``outdir``.
 
@@ -238,4 +252,5 @@ def run(cfg, outdir, progress: bool | None = None) -> RunResult:
         scene.plots(outdir, scene)
     table = {k: np.array([float(r[k]) for r in rows], dtype=float) for k in rows[0]} if rows else {}
     n_fluid = int((scene.state.ptype == FLUID).sum())
+    _write_summary(outdir, solver, runner, wall, scene.state.n, n_fluid)
     return RunResult(outdir, frames["n"], runner.step_count, wall, scene.state.n, n_fluid, table, solver, runner)
