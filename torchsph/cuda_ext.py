@@ -13,6 +13,7 @@ kernel only) so the kernel logic can be tested on a machine without a GPU.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import pathlib
 import re
@@ -44,6 +45,19 @@ def _arch_list() -> str:
     return ";".join(f"{a}.{b}" for a, b in sorted(archs))
 
 
+@contextlib.contextmanager
+def cuda_arch_env():
+    """TORCH_CUDA_ARCH_LIST = sm_90 + the visible devices' archs while building (unless the user set it)."""
+    saved = os.environ.get("TORCH_CUDA_ARCH_LIST")
+    if not saved:
+        os.environ["TORCH_CUDA_ARCH_LIST"] = _arch_list()
+    try:
+        yield
+    finally:
+        if not saved:
+            os.environ.pop("TORCH_CUDA_ARCH_LIST", None)
+
+
 def _fake_cell_list(pos, lo, cell_size, box, shape, periodic, morton_bits, num_hashes, rc2, K, S):
     n = pos.shape[0]
     return (pos.new_empty((n,), dtype=torch.int64), pos.new_empty((n, K), dtype=torch.int64),
@@ -66,17 +80,11 @@ def _build(cpu_only: bool) -> None:
              extra_cflags=["-O3", "-DTORCHSPH_CPU_ONLY=1"], with_cuda=False, is_python_module=False,
              verbose=verbose)
         return
-    saved = os.environ.get("TORCH_CUDA_ARCH_LIST")
-    if not saved:
-        os.environ["TORCH_CUDA_ARCH_LIST"] = _arch_list()
-    try:
+    with cuda_arch_env():
         load(name="torchsph_neighbors", sources=[decl, str(_CSRC / "neighbors_cuda.cu")],
              build_directory=str(bdir), extra_cflags=["-O3"],
              extra_cuda_cflags=["-O3", "--fmad=false", "-lineinfo"], with_cuda=True,
              is_python_module=False, verbose=verbose)
-    finally:
-        if not saved:
-            os.environ.pop("TORCH_CUDA_ARCH_LIST", None)
 
 
 def load(cpu_only: bool = False):

@@ -20,11 +20,11 @@ from __future__ import annotations
 import os
 import threading
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
-from .cuda_ext import _CSRC, _arch_list, build_directory
+from .cuda_ext import _CSRC, build_directory, cuda_arch_env
 from .state import Rates
 from .terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
 from .walls import AdamiWalls
@@ -60,17 +60,11 @@ def load(cuda: bool | None = None):
         decl = str(_CSRC / "interactions.cpp")
         try:
             if cuda:
-                saved = os.environ.get("TORCH_CUDA_ARCH_LIST")
-                if not saved:
-                    os.environ["TORCH_CUDA_ARCH_LIST"] = _arch_list()
-                try:
+                with cuda_arch_env():
                     cpp_load(name="torchsph_interactions", sources=[decl, str(_CSRC / "interactions.cu")],
                              build_directory=str(bdir), extra_cflags=["-O3"],
                              extra_cuda_cflags=["-O3", "-lineinfo"], with_cuda=True, is_python_module=False,
                              verbose=verbose)
-                finally:
-                    if not saved:
-                        os.environ.pop("TORCH_CUDA_ARCH_LIST", None)
             else:
                 src = bdir / "interactions_cpu_only.cpp"
                 text = "#define TORCHSPH_CPU_ONLY 1\n" + (_CSRC / "interactions.cu").read_text()
@@ -112,6 +106,16 @@ class FusedWCSPH:
     dd_gravity: tuple = ()
     gravity: tuple | None = None  # the Gravity term's g (added to dv/dt), None without it
     walls: AdamiWalls | None = None
+    _g: dict = field(default_factory=dict, repr=False, compare=False)  # gravity on each (dtype, device)
+
+    def gravity_tensor(self, like: torch.Tensor) -> torch.Tensor:
+        """The Gravity term's g as a device tensor, made once per (dtype, device): no host-to-device
+        copy per stage (and none inside a CUDA-graph capture)."""
+        key = (like.dtype, like.device)
+        g = self._g.get(key)
+        if g is None:
+            g = self._g[key] = torch.tensor(self.gravity, dtype=like.dtype, device=like.device)
+        return g
 
     @classmethod
     def from_scene(cls, scene, kernel_name: str, h: float) -> "FusedWCSPH":
@@ -163,7 +167,8 @@ class FusedWCSPH:
                                    list(self.periodic), self.kernel, self.h, self.flags, self.alpha, self.beta, 0.01,
                                    self.delta, self.c0, self.rho0, list(self.dd_gravity))
         if self.gravity is not None:
-            dv = dv + torch.tensor(self.gravity, dtype=dv.dtype, device=dv.device)
+            dv = dv + (torch.tensor(self.gravity, dtype=dv.dtype, device=dv.device)
+                       if torch.compiler.is_compiling() else self.gravity_tensor(dv))
         return s, Rates(drho if self.flags & (CONTINUITY | DD) else None, dv)
 
 
