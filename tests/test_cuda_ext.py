@@ -205,3 +205,32 @@ def test_rejects_cpu_positions_on_cuda_backend():
     s = NeighborSearch(make_domain(2, False), 0.05, backend="cuda")
     with pytest.raises(ValueError, match="CUDA device"):
         s.update(torch.rand(10, 2), NeighborList(None, None, None, None, 8, 4))
+
+
+PATH_CASES = list(itertools.product(("random", "clustered", "lattice"), (2, 3), (False, True), ("linear", "morton")))
+
+
+@pytest.mark.skipif(not CPU_EXT, reason="CPU build of the kernels disabled")
+@pytest.mark.parametrize("kind,dim,periodic,hash_kind", PATH_CASES,
+                         ids=[f"{k}-{d}d-{'per' if p else 'wall'}-{h}" for k, d, p, h in PATH_CASES])
+def test_cpu_paths_bit_identical(monkeypatch, kind, dim, periodic, hash_kind):
+    """The CPU op's fast path (counting sort, per-cell stencils) and its at::sort fallback give
+    exactly the outputs of the serial mirror of the CUDA pipeline (shared finish_sort_one and
+    neighbor_row): same order, same rows in the same slot order, same counts and flags."""
+    from torchsph import cuda_ext
+
+    op = cuda_ext.load(cpu_only=True)
+    dom, pos, cutoff = inputs(kind, dim, periodic, torch.float32, torch.device("cpu"), 11 + dim)
+    s = NeighborSearch(dom, cutoff, backend="torch", hash=hash_kind)
+    full = s.allocate(pos)
+    for K, S in ((full.max_neighbors, full.cell_capacity), (3, full.cell_capacity), (full.max_neighbors, 1)):
+        monkeypatch.setenv("TORCHSPH_NBR_CPU_PATH", "kernels")
+        ref = cuda_ext.cell_list(pos, s.grid, dom.length, cutoff, K, S, op=op)
+        monkeypatch.delenv("TORCHSPH_NBR_CPU_PATH")
+        fast = cuda_ext.cell_list(pos, s.grid, dom.length, cutoff, K, S, op=op)
+        monkeypatch.setenv("TORCHSPH_NBR_CPU_SORT", "stable_sort")
+        fallback = cuda_ext.cell_list(pos, s.grid, dom.length, cutoff, K, S, op=op)
+        monkeypatch.delenv("TORCHSPH_NBR_CPU_SORT")
+        for got in (fast, fallback):
+            for a, b in zip(ref, got):
+                assert a.dtype == b.dtype and torch.equal(a, b)

@@ -2,12 +2,16 @@
 //
 // The per-particle work (cell coordinates, hash, cell boundaries, one neighbour row) lives in
 // host/device functions shared by the CUDA kernels and the CPU implementation, so the CPU build
-// (-DTORCHSPH_CPU_ONLY, compiled as C++ with no CUDA at all) tests the very code the kernels run.
+// (-DTORCHSPH_CPU_ONLY, compiled as C++ with no CUDA at all) can test the very code the kernels
+// run. The CPU op's default path (run_cpu) organises the passes its own way for speed;
+// TORCHSPH_NBR_CPU_PATH=kernels selects run_cpu_kernels, a serial mirror of the CUDA pipeline
+// over the shared functions (tests compare both paths exactly).
 //
 // Semantics match torchsph.neighbors._torch_backend exactly (same order, same rows):
 //   * cell coords floor((x - lo) / size), wrapped (Python modulo) on periodic axes, clamped;
 //   * hash linear (x fastest) or Morton (bit b of axis a at b * dim + a);
-//   * stable sort of the hashes (CUB radix sort over the needed bits only, or at::sort on CPU);
+//   * stable sort of the hashes (CUB radix sort over the needed bits only; on the CPU a stable
+//     counting sort, or at::sort(stable) when the hash range is much larger than N);
 //   * stencil offsets in itertools.product((-1, 0, 1), repeat=dim) order, out-of-grid cells on
 //     non-periodic axes skipped, only the first S particles of each cell scanned, self excluded,
 //     minimum image dr - L * rint(dr / L) on periodic axes, r2 < rc2 (rc2 cast to the dtype).
@@ -244,8 +248,185 @@ Result empty_result(const at::Tensor& pos, int64_t K) {
 }
 
 // ------------------------------------------------------------------------------------------
-// CPU implementation (same per-particle functions, serial hash + at::sort(stable)).
+// CPU implementation (host code only; the CUDA kernels below do not use it).
+//
+// Same results as the kernels and the torch backend, with CPU-friendly passes:
+//   1. hash every particle (parallel over particles) into 32- or 64-bit keys;
+//   2. counting sort by key (histogram, exclusive scan, scatter in input order): O(N + cells),
+//      stable, so the permutation equals at::sort(stable=true); the scatter also writes the
+//      int64 order and the packed sorted positions (no separate reorder pass);
+//   3. cell start of key k is off[k], its end off[k + 1] (empty cells: start == end), so the
+//      shared per-row code reads cstart = off, cend = off + 1;
+//   4. rows (parallel over particles): the 3^D stencil ranges are computed once per run of
+//      particles of one cell, candidates are tested branch-free, in the kernels' order
+//      (stencil order, then ascending j), so every row equals neighbor_row's.
+// A hash range much larger than N (sparse Morton codes) would make the counting sort's
+// O(cells) passes dominate; it then falls back to at::sort(stable) of the keys.
 // ------------------------------------------------------------------------------------------
+template <typename T, int D, bool Periodic>
+void cpu_rows(int64_t b, int64_t e, const PackedPos<T, D>* __restrict__ spos, const int32_t* __restrict__ off,
+              const Grid<T>& g, int64_t* __restrict__ idx, int64_t* __restrict__ count, bool* cell_overflow) {
+  constexpr int kStencil = D == 1 ? 3 : (D == 2 ? 9 : 27);
+  const int64_t K = g.K, N = g.N;
+  int64_t rs[kStencil], re[kStencil];
+  int nr = 0;
+  int64_t run_end = b;  // particles [.., run_end) share the stencil in rs/re
+  bool over = false;
+  int64_t dummy = 0;
+  for (int64_t i = b; i < e; ++i) {
+    const PackedPos<T, D> p = spos[i];
+    if (i >= run_end) {  // first particle of a cell (or of this chunk): its stencil ranges
+      int64_t c[D];
+      for (int a = 0; a < D; ++a) c[a] = cell_coord(p.x[a], a, g);
+      const uint64_t h0 = cell_hash<T, D>(c, g);
+      if (off[h0 + 1] - off[h0] > g.S) over = true;
+      run_end = off[h0 + 1];
+      nr = 0;
+      for (int o = 0; o < kStencil; ++o) {
+        int64_t nc[D];
+        bool inside = true;
+        int rem = o;
+        for (int a = D - 1; a >= 0; --a) {  // axis 0 is the slowest digit, as in itertools.product
+          const int d = rem % 3 - 1;
+          rem /= 3;
+          int64_t v = c[a] + d;
+          const int64_t n = g.shape[a];
+          if (g.periodic[a]) {
+            v = v < 0 ? v + n : (v >= n ? v - n : v);
+          } else if (v < 0 || v >= n) {
+            inside = false;
+          }
+          nc[a] = v;
+        }
+        if (!inside) continue;
+        const uint64_t h = cell_hash<T, D>(nc, g);
+        const int64_t s = off[h];
+        int64_t t = off[h + 1];
+        if (t - s > g.S) t = s + g.S;
+        if (t > s) {
+          rs[nr] = s;
+          re[nr] = t;
+          ++nr;
+        }
+      }
+    }
+    int64_t* __restrict__ row = idx + i * K;
+    int64_t cnt = 0;
+    for (int r = 0; r < nr; ++r) {
+      const int64_t s = rs[r], t = re[r];
+      for (int64_t j = s; j < t; ++j) {
+        const PackedPos<T, D> q = spos[j];
+        T r2 = T(0);
+        for (int a = 0; a < D; ++a) {
+          T dr = p.x[a] - q.x[a];
+          if (Periodic && g.periodic[a]) dr = dr - g.box[a] * t_rint(dr / g.box[a]);
+          r2 = a == 0 ? dr * dr : r2 + dr * dr;
+        }
+        const bool ok = (r2 < g.rc2) & (j != i);
+        int64_t* dst = cnt < K ? row + cnt : &dummy;  // branch-free append; the count goes on past K
+        *dst = j;
+        cnt += ok;
+      }
+    }
+    for (int64_t k = cnt; k < K; ++k) row[k] = N;
+    count[i] = cnt;
+  }
+  if (over) *cell_overflow = true;
+}
+
+template <typename T, int D, typename KeyT>
+void run_cpu(const at::Tensor& pos, const Grid<T>& g, int64_t num_hashes, at::Tensor& order, at::Tensor& idx,
+             at::Tensor& count, at::Tensor& over) {
+  const int64_t N = g.N;
+  const T* p = pos.data_ptr<T>();
+  auto opt = pos.options();
+  const auto key_dtype = sizeof(KeyT) == 4 ? at::kInt : at::kLong;
+  at::Tensor keys = at::empty({N}, opt.dtype(key_dtype));
+  auto* kp = reinterpret_cast<KeyT*>(keys.data_ptr());
+  at::parallel_for(0, N, 1 << 15, [&](int64_t b, int64_t e) {
+    for (int64_t i = b; i < e; ++i) kp[i] = static_cast<KeyT>(particle_hash<T, D>(p + i * D, g));
+  });
+
+  at::Tensor spos_t = at::empty({N * static_cast<int64_t>(sizeof(PackedPos<T, D>))}, opt.dtype(at::kByte));
+  auto* sp = reinterpret_cast<PackedPos<T, D>*>(spos_t.data_ptr<uint8_t>());
+  int64_t* op = order.data_ptr<int64_t>();
+  auto pack = [&](int64_t d, int64_t src) {
+    op[d] = src;
+    PackedPos<T, D> q;
+    for (int a = 0; a < PadWidth<D>::value; ++a) q.x[a] = a < D ? p[src * D + a] : T(0);
+    sp[d] = q;
+  };
+  at::Tensor off_t;
+  const char* env = std::getenv("TORCHSPH_NBR_CPU_SORT");  // "stable_sort": force the fallback (tests)
+  const bool counting = num_hashes <= 8 * N + (int64_t(1) << 20) &&
+                        !(env != nullptr && std::strcmp(env, "stable_sort") == 0);
+  if (counting) {
+    // stable counting sort: counts of key k in off[k + 2], prefix sums so that off[k + 1] is the
+    // start of cell k, scatter in input order with off[k + 1] as cell k's cursor; afterwards
+    // off[k + 1] is the end of cell k, i.e. off[k] the start of cell k for every k.
+    off_t = at::empty({num_hashes + 2}, opt.dtype(at::kInt));
+    int32_t* off = off_t.data_ptr<int32_t>();
+    std::memset(off, 0, sizeof(int32_t) * static_cast<size_t>(num_hashes + 2));
+    for (int64_t i = 0; i < N; ++i) ++off[static_cast<int64_t>(kp[i]) + 2];
+    for (int64_t m = 2; m <= num_hashes + 1; ++m) off[m] += off[m - 1];
+    for (int64_t i = 0; i < N; ++i) pack(off[static_cast<int64_t>(kp[i]) + 1]++, i);
+  } else {
+    auto sorted = at::sort(keys.to(at::kLong), /*stable=*/true, /*dim=*/0, /*descending=*/false);
+    const at::Tensor skey = std::get<0>(sorted).contiguous();
+    const at::Tensor sval = std::get<1>(sorted).contiguous();
+    const int64_t* sk = skey.data_ptr<int64_t>();
+    const int64_t* sv = sval.data_ptr<int64_t>();
+    off_t = at::empty({num_hashes + 1}, opt.dtype(at::kInt));
+    int32_t* off = off_t.data_ptr<int32_t>();
+    // off[k] = first sorted index with key >= k, for every k (filled run by run)
+    int64_t k = 0;
+    for (int64_t i = 0; i < N; ++i) {
+      for (; k <= sk[i]; ++k) off[k] = static_cast<int32_t>(i);
+      pack(i, sv[i]);
+    }
+    for (; k <= num_hashes; ++k) off[k] = static_cast<int32_t>(N);
+  }
+  const int32_t* off = off_t.data_ptr<int32_t>();
+  std::atomic<bool> flag{false};
+  int64_t* ip = idx.data_ptr<int64_t>();
+  int64_t* cp = count.data_ptr<int64_t>();
+  at::parallel_for(0, N, 1024, [&](int64_t b, int64_t e) {
+    bool local = false;
+    if (g.any_periodic) cpu_rows<T, D, true>(b, e, sp, off, g, ip, cp, &local);
+    else cpu_rows<T, D, false>(b, e, sp, off, g, ip, cp, &local);
+    if (local) flag.store(true);
+  });
+  if (flag.load()) over.fill_(true);
+}
+
+// Serial mirror of the CUDA pipeline on the CPU: the shared finish_sort_one and neighbor_row
+// (the functions the kernels call), with at::sort(stable) in place of CUB's radix sort.
+template <typename T, int D>
+void run_cpu_kernels(const at::Tensor& pos, const Grid<T>& g, int64_t num_hashes, at::Tensor& order,
+                     at::Tensor& idx, at::Tensor& count, at::Tensor& over) {
+  const int64_t N = g.N, K = g.K;
+  auto opt = pos.options();
+  at::Tensor keys = at::empty({N}, opt.dtype(at::kLong));
+  at::Tensor cstart = at::zeros({num_hashes}, opt.dtype(at::kInt));
+  at::Tensor cend = at::zeros({num_hashes}, opt.dtype(at::kInt));
+  const T* p = pos.data_ptr<T>();
+  int64_t* kp = keys.data_ptr<int64_t>();
+  for (int64_t i = 0; i < N; ++i) kp[i] = static_cast<int64_t>(particle_hash<T, D>(p + i * D, g));
+  auto sorted = at::sort(keys, /*stable=*/true, /*dim=*/0, /*descending=*/false);
+  const at::Tensor skey = std::get<0>(sorted).contiguous();
+  const at::Tensor sval = std::get<1>(sorted).contiguous();
+  at::Tensor spos = at::empty({N * static_cast<int64_t>(sizeof(PackedPos<T, D>))}, opt.dtype(at::kByte));
+  auto* sp = reinterpret_cast<PackedPos<T, D>*>(spos.data_ptr<uint8_t>());
+  for (int64_t i = 0; i < N; ++i)
+    finish_sort_one<T, D>(i, skey.data_ptr<int64_t>(), sval.data_ptr<int64_t>(), p, N, cstart.data_ptr<int32_t>(),
+                          cend.data_ptr<int32_t>(), order.data_ptr<int64_t>(), sp);
+  bool flag = false;
+  for (int64_t i = 0; i < N; ++i)
+    neighbor_row<T, D, int64_t>(i, sp, cstart.data_ptr<int32_t>(), cend.data_ptr<int32_t>(), g,
+                                idx.data_ptr<int64_t>() + i * K, count.data_ptr<int64_t>(), &flag);
+  if (flag) over.fill_(true);
+}
+
 Result cell_list_cpu(const at::Tensor& pos_in, at::ArrayRef<double> lo, at::ArrayRef<double> cell_size,
                      at::ArrayRef<double> box, at::IntArrayRef shape, at::IntArrayRef periodic,
                      int64_t morton_bits, int64_t num_hashes, double rc2, int64_t K, int64_t S) {
@@ -255,39 +436,19 @@ Result cell_list_cpu(const at::Tensor& pos_in, at::ArrayRef<double> lo, at::Arra
   if (N == 0) return empty_result(pos_in, K);
   const at::Tensor pos = pos_in.contiguous();
   auto li = pos.options().dtype(at::kLong);
-  at::Tensor keys = at::empty({N}, li);
-  at::Tensor order, idx = at::empty({N, K}, li), count = at::empty({N}, li);
+  at::Tensor order = at::empty({N}, li), idx = at::empty({N, K}, li), count = at::empty({N}, li);
   at::Tensor over = at::zeros({}, pos.options().dtype(at::kBool));
-  at::Tensor cstart = at::zeros({num_hashes}, pos.options().dtype(at::kInt));
-  at::Tensor cend = at::zeros({num_hashes}, pos.options().dtype(at::kInt));
+  const bool wide = num_hashes > (int64_t(1) << 31);  // 32-bit keys (stored as int32) otherwise
+  const char* path = std::getenv("TORCHSPH_NBR_CPU_PATH");
+  const bool kernels = path != nullptr && std::strcmp(path, "kernels") == 0;
   AT_DISPATCH_FLOATING_TYPES(pos.scalar_type(), "cell_list_cpu", [&] {
     using T = scalar_t;
     const Grid<T> g = make_grid<T>(dim, lo, cell_size, box, shape, periodic, morton_bits, rc2, N, K, S);
     auto run = [&](auto dim_tag) {
       constexpr int D = decltype(dim_tag)::value;
-      const T* p = pos.data_ptr<T>();
-      int64_t* kp = keys.data_ptr<int64_t>();
-      for (int64_t i = 0; i < N; ++i) kp[i] = static_cast<int64_t>(particle_hash<T, D>(p + i * D, g));
-      auto sorted = at::sort(keys, /*stable=*/true, /*dim=*/0, /*descending=*/false);
-      const at::Tensor skey = std::get<0>(sorted).contiguous();
-      const at::Tensor sval = std::get<1>(sorted).contiguous();
-      order = at::empty({N}, li);
-      at::Tensor spos = at::empty({N * static_cast<int64_t>(sizeof(PackedPos<T, D>))}, pos.options().dtype(at::kByte));
-      auto* sp = reinterpret_cast<PackedPos<T, D>*>(spos.data_ptr<uint8_t>());
-      const int64_t* sk = skey.data_ptr<int64_t>();
-      const int64_t* sv = sval.data_ptr<int64_t>();
-      for (int64_t i = 0; i < N; ++i)
-        finish_sort_one<T, D>(i, sk, sv, p, N, cstart.data_ptr<int32_t>(), cend.data_ptr<int32_t>(),
-                              order.data_ptr<int64_t>(), sp);
-      std::atomic<bool> flag{false};
-      at::parallel_for(0, N, 256, [&](int64_t b, int64_t e) {
-        bool local = false;
-        for (int64_t i = b; i < e; ++i)
-          neighbor_row<T, D, int64_t>(i, sp, cstart.data_ptr<int32_t>(), cend.data_ptr<int32_t>(), g,
-                                      idx.data_ptr<int64_t>() + i * K, count.data_ptr<int64_t>(), &local);
-        if (local) flag.store(true);
-      });
-      over.fill_(flag.load());
+      if (kernels) run_cpu_kernels<T, D>(pos, g, num_hashes, order, idx, count, over);
+      else if (wide) run_cpu<T, D, uint64_t>(pos, g, num_hashes, order, idx, count, over);
+      else run_cpu<T, D, uint32_t>(pos, g, num_hashes, order, idx, count, over);
     };
     if (dim == 1) run(std::integral_constant<int, 1>{});
     else if (dim == 2) run(std::integral_constant<int, 2>{});
