@@ -187,11 +187,13 @@ def neighbour_builds(H, device, backends, repeats=20):
     sol, scene = make_solver([f"scene.H_over_dx={H}"], device)
     pos = scene.state.pos.to(device)
     out = {}
+    K = None
     from torchsph.neighbors import NeighborSearch
     for b in backends:
         try:
             search = NeighborSearch(scene.domain, sol.search.cutoff, b, "linear", 1.5)
             nb = search.allocate(pos)
+            K = nb.max_neighbors
             for _ in range(3):
                 search.update(pos, nb)
             sync(device)
@@ -203,16 +205,40 @@ def neighbour_builds(H, device, backends, repeats=20):
         except Exception as err:
             out[b] = None
             ERRORS.append(f"neighbour backend {b} at H={H}: {type(err).__name__}: {err}"[:400])
+    # the bare torch_cluster.radius_graph call (edge list only: no sort, no dense layout), same
+    # positions, cutoff and neighbour capacity: the honest baseline for the speedups
+    raw = None
+    if "torch_cluster" in backends and K is not None:
+        try:
+            import torch_cluster
+
+            def call():
+                return torch_cluster.radius_graph(pos, r=sol.search.cutoff, max_num_neighbors=K)
+
+            for _ in range(3):
+                call()
+            sync(device)
+            t0 = time.perf_counter()
+            for _ in range(repeats):
+                call()
+            sync(device)
+            raw = (time.perf_counter() - t0) / repeats
+        except Exception as err:
+            ERRORS.append(f"raw radius_graph at H={H}: {type(err).__name__}: {err}"[:400])
     N = scene.state.n
     ms = {b: (None if v is None else round(1e3 * v, 4)) for b, v in out.items()}
     rec = {"case": "neighbour_build", "device": device_name(device), "dim": 2, "particles": N, "steps": repeats,
-           "wall_s": None, "particle_steps_per_s": None, "particle_evals_per_s": None, "ms_per_build": ms}
-    ref = out.get("torch_cluster")
+           "wall_s": None, "particle_steps_per_s": None, "particle_evals_per_s": None, "ms_per_build": ms,
+           "ms_raw_radius_graph": None if raw is None else round(1e3 * raw, 4),
+           "threads": torch.get_num_threads()}
+    ref = out.get("torch_cluster")  # our torch_cluster backend: radius_graph + conversion to the dense layout
     for b, v in out.items():
         if v and ref:
             rec[f"speedup_{b}_vs_radius_graph"] = round(ref / v, 2)
+        if v and raw:
+            rec[f"speedup_{b}_vs_raw_radius_graph"] = round(raw / v, 2)
     RECORDS.append(rec)
-    log(f"neighbour build N={N}: {ms}")
+    log(f"neighbour build N={N}: {ms}, raw radius_graph {rec['ms_raw_radius_graph']} ms")
 
 
 @guarded
@@ -296,7 +322,8 @@ def write(outdir, device, quiet=False):
                      f"{r['particle_steps_per_s']:.3g} | {r['particle_evals_per_s']:.3g} | {notes} |")
     for r in RECORDS:
         if r["case"] == "neighbour_build":
-            lines.append(f"\nNeighbour build, N = {r['particles']}: ms per full rebuild {r['ms_per_build']}; "
+            lines.append(f"\nNeighbour build, N = {r['particles']}: ms per full rebuild {r['ms_per_build']}, "
+                         f"raw radius_graph {r.get('ms_raw_radius_graph')} ms; "
                          + ", ".join(f"{k} = {v}" for k, v in r.items() if k.startswith("speedup")))
         if r["case"] == "stage_split":
             lines.append(f"\nStage split (Table 2 analogue, torch.profiler device time), N = {r['particles']}, "
