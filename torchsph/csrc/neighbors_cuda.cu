@@ -22,6 +22,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <cstdint>
@@ -251,13 +252,13 @@ Result empty_result(const at::Tensor& pos, int64_t K) {
 // CPU implementation (host code only; the CUDA kernels below do not use it).
 //
 // Same results as the kernels and the torch backend, with CPU-friendly passes:
-//   1. hash every particle (parallel over particles) into 32- or 64-bit keys;
+//   1. hash every particle (parallel over chunks of particles) into 32- or 64-bit keys;
 //   2. counting sort by key (histogram, exclusive scan, scatter in input order): O(N + cells),
 //      stable, so the permutation equals at::sort(stable=true); the scatter also writes the
 //      int64 order and the packed sorted positions (no separate reorder pass);
 //   3. cell start of key k is off[k], its end off[k + 1] (empty cells: start == end), so the
 //      shared per-row code reads cstart = off, cend = off + 1;
-//   4. rows (parallel over particles): the 3^D stencil ranges are computed once per run of
+//   4. rows (parallel over chunks of particles, handed out dynamically): the 3^D stencil ranges are computed once per run of
 //      particles of one cell, candidates are tested branch-free, in the kernels' order
 //      (stencil order, then ascending j), so every row equals neighbor_row's.
 // A hash range much larger than N (sparse Morton codes) would make the counting sort's
@@ -334,6 +335,24 @@ void cpu_rows(int64_t b, int64_t e, const PackedPos<T, D>* __restrict__ spos, co
   if (over) *cell_overflow = true;
 }
 
+// f(b, e) over [0, N) in chunks handed out by an atomic counter to at::get_num_threads()
+// workers: a worker that the OS deschedules (other processes on the cores) holds up at most one
+// chunk, where the static halves of at::parallel_for would hold up half of the work.
+template <typename F>
+void parallel_chunks(int64_t N, int64_t chunk, const F& f) {
+  const int64_t nchunks = (N + chunk - 1) / chunk;
+  const int64_t workers = std::min<int64_t>(at::get_num_threads(), nchunks);
+  if (workers <= 1 || at::in_parallel_region()) {
+    f(int64_t(0), N);
+    return;
+  }
+  std::atomic<int64_t> next{0};
+  at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
+    for (int64_t c = next.fetch_add(1); c < nchunks; c = next.fetch_add(1))
+      f(c * chunk, std::min(N, (c + 1) * chunk));
+  });
+}
+
 template <typename T, int D, typename KeyT>
 void run_cpu(const at::Tensor& pos, const Grid<T>& g, int64_t num_hashes, at::Tensor& order, at::Tensor& idx,
              at::Tensor& count, at::Tensor& over) {
@@ -343,7 +362,7 @@ void run_cpu(const at::Tensor& pos, const Grid<T>& g, int64_t num_hashes, at::Te
   const auto key_dtype = sizeof(KeyT) == 4 ? at::kInt : at::kLong;
   at::Tensor keys = at::empty({N}, opt.dtype(key_dtype));
   auto* kp = reinterpret_cast<KeyT*>(keys.data_ptr());
-  at::parallel_for(0, N, 1 << 15, [&](int64_t b, int64_t e) {
+  parallel_chunks(N, int64_t(1) << 16, [&](int64_t b, int64_t e) {
     for (int64_t i = b; i < e; ++i) kp[i] = static_cast<KeyT>(particle_hash<T, D>(p + i * D, g));
   });
 
@@ -390,7 +409,7 @@ void run_cpu(const at::Tensor& pos, const Grid<T>& g, int64_t num_hashes, at::Te
   std::atomic<bool> flag{false};
   int64_t* ip = idx.data_ptr<int64_t>();
   int64_t* cp = count.data_ptr<int64_t>();
-  at::parallel_for(0, N, 1024, [&](int64_t b, int64_t e) {
+  parallel_chunks(N, 2048, [&](int64_t b, int64_t e) {
     bool local = false;
     if (g.any_periodic) cpu_rows<T, D, true>(b, e, sp, off, g, ip, cp, &local);
     else cpu_rows<T, D, false>(b, e, sp, off, g, ip, cp, &local);
