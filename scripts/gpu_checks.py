@@ -10,7 +10,10 @@
    Tolerances: float64  |d front| <= 1e-6 H,   |d P1| <= 1e-4 rho0 g H
                float32  |d front| <= 0.5 dx,   |d P1| <= 0.05 rho0 g H
    (float32 round-off differs between devices: different reduction orders and fused kernels; the
-   differences grow in the splash but stay below these bounds up to t = 0.3 s at H/dx = 20).
+   differences grow in the splash but stay below these bounds up to t = 0.3 s at H/dx = 20;
+   the front reaches the right wall at t ~ 0.77 s, so P1 is 0 in both runs up to 0.3 s: pass
+   --t-end 0.9 to compare impact pressures too (not yet run; the float32 bounds may be too tight
+   for the chaotic splash after the impact)).
 Writes DIR/gpu_checks.json (DIR = --out, else $OUT, else .); exit status 1 when a check fails.
 """
 from __future__ import annotations

@@ -64,6 +64,23 @@ def test_rates_match_pair_path(ov, kernel, dtype):
     _compare(pa, fu, dtype)
 
 
+@pytest.mark.parametrize("ov", [["scene.H_over_dx=10"], ["scene=hydrostatic", "scene.resolution=8"],
+                                ["scene=dam_break_3d", "scene.resolution=3"]], ids=["dam_break", "hydrostatic", "3d"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+def test_kernel_gradient_correction_matches_pair_path(ov, dtype):
+    """PressureGradient(kernel_correction=True): the fused kernel's moment matrix, its inverse (by
+    the adjugate, 2D and 3D) and the free-surface switch (tr M / d < 0.9 -> L = I) against the pair
+    path's; and the correction changes the rates (it is not silently dropped)."""
+    ov = ov + ["scene.kernel_correction=true"]
+    pa, fu = _solver(ov, "pairs", dtype), _solver(ov, "fused", dtype)
+    assert fu.fused is not None and fu.fused.flags & 64
+    _compare(pa, fu, dtype)
+    plain = _solver(ov[:-1] + ["scene.kernel_correction=false"], "fused", dtype)
+    s, nb = _perturbed(plain)
+    t = torch.zeros((), dtype=torch.float64)
+    assert _rel(plain._rhs(s, t, nb)[1].dv_dt, fu._rhs(s, t, nb)[1].dv_dt) > 1e-3
+
+
 def test_periodic_minimum_image_and_wall_viscosity():
     """A periodic box (Taylor-Green geometry) with Continuity, pressure, AV on walls too, and
     density diffusion without gravity: every flag path of the kernel."""

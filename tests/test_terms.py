@@ -97,3 +97,38 @@ def test_uniform_pressure_gives_no_force_inside_a_lattice():
     inner = ((s.pos > 3 * DX) & (s.pos < (n_side - 3) * DX)).all(1)
     edge = ~((s.pos > DX) & (s.pos < (n_side - 1) * DX)).all(1)
     assert float(dv[inner].norm(dim=1).max()) < 1e-9 * float(dv[edge].norm(dim=1).max())
+
+
+@pytest.mark.parametrize("kernel_name", ["wendland_c2", "cubic_spline"])
+def test_kernel_gradient_correction_balances_a_linear_pressure_exactly(kernel_name):
+    """A linear (hydrostatic-like) pressure on a perturbed lattice of uniform density: the corrected
+    symmetric pressure term gives -grad p / rho to round-off wherever the support is full (up to the
+    p_i sum_j V_j grad W_ij part, zero for a uniform pressure only on a regular lattice: so the
+    lattice is left regular and only p varies), while the uncorrected one misses by the kernel's
+    lattice moment (2.6 % for Wendland C2 at h = 1.3 dx)."""
+    n_side = 16
+    pos = lattice((0.0, 0.0), (n_side * DX, n_side * DX), DX)
+    n = pos.shape[0]
+    rho = torch.full((n,), 1000.0, dtype=torch.float64)
+    grad_p = torch.tensor([300.0, -9810.0], dtype=torch.float64)
+    p = 5e4 + pos @ grad_p
+    s = ParticleState(pos=pos, vel=torch.zeros(n, 2, dtype=torch.float64), rho=rho, p=p,
+                      cs=torch.full((n,), 20.0, dtype=torch.float64), m=rho * DX**2,
+                      ptype=torch.zeros(n, dtype=torch.int8), pid=torch.arange(n), e=torch.zeros(n, dtype=torch.float64))
+    kernel = make_kernel(kernel_name, 2)
+    dom = Domain((-1.0, -1.0), (3.0, 3.0))
+    nbrs = NeighborSearch(dom, kernel.support * H).allocate(pos)
+    s = s.permute(nbrs.order)
+    pr = make_pairs(s.pos, nbrs, kernel, H, dom)
+    inner = ((s.pos > 3 * DX) & (s.pos < (n_side - 3) * DX)).all(1)
+    exact = -grad_p / 1000.0
+    plain = PressureGradient()(s, pr, 0.0).dv_dt[inner]
+    fixed = PressureGradient(kernel_correction=True)(s, make_pairs(s.pos, nbrs, kernel, H, dom), 0.0).dv_dt[inner]
+    err_plain = float(((plain - exact).norm(dim=1) / exact.norm()).max())
+    err_fixed = float(((fixed - exact).norm(dim=1) / exact.norm()).max())
+    assert err_fixed < 1e-10
+    if kernel_name == "wendland_c2":
+        assert 0.02 < err_plain < 0.03
+    # at the free edge of the blob the correction switches itself off (L = I): no blow-up there
+    edge = PressureGradient(kernel_correction=True)(s, make_pairs(s.pos, nbrs, kernel, H, dom), 0.0).dv_dt[~inner]
+    assert torch.isfinite(edge).all()

@@ -76,6 +76,20 @@ def test_hydrostatic_tank(tmp_path):
     assert float(res.diagnostics["ke_norm"].max()) < 1e-3
 
 
+def test_hydrostatic_kernel_gradient_correction_halves_the_pressure_error(tmp_path):
+    """The plain symmetric pressure term settles ~3 % too high (the kernel's lattice moment, 0.974
+    for Wendland C2 at h = 1.3 dx); the corrected one balances rho g. 10 across H to t* = 6
+    (measured: median probe error 1.7 % with the correction, 4.0 % without)."""
+    med = {}
+    for kgc in (True, False):
+        res = _run(tmp_path / str(kgc), ["scene=hydrostatic", "scene.resolution=10", "scene.t_star_end=6",
+                                         f"scene.kernel_correction={str(kgc).lower()}"])
+        med[kgc] = float(np.median(res.diagnostics["p_err_probe"][1:]))
+        assert int(res.diagnostics["n_outside"].max()) == 0
+    assert med[True] < 0.03
+    assert med[True] < 0.6 * med[False]
+
+
 def test_sod_shock_tube(tmp_path):
     res = _run(tmp_path, ["scene=shock_tube", "run=shock_tube", "scene.resolution=400"])
     for k in ("err_head_h", "err_contact_h", "err_shock_h"):

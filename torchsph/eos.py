@@ -15,12 +15,15 @@ import torch
 class Tait:
     """Tait (Cole) equation for weakly-compressible liquids (Monaghan 1994; Batchelor 1967):
     p = B ((rho/rho0)^gamma - 1) + p_background,  B = rho0 c0^2 / gamma;
-    c = c0 (rho/rho0)^((gamma-1)/2)."""
+    c = c0 (rho/rho0)^((gamma-1)/2).
+    Tension cut-off (optional): with ``p_min`` set, p = max(p, p_min) (Pa), e.g. p_min = 0 for a
+    liquid that cannot hold tension at a free surface; off (None) by default."""
 
     rho0: float
     c0: float
     gamma: float = 7.0
     p_background: float = 0.0
+    p_min: float | None = None
 
     @property
     def B(self) -> float:
@@ -29,7 +32,8 @@ class Tait:
     uses_energy = False
 
     def pressure(self, rho: torch.Tensor, e: torch.Tensor | None = None) -> torch.Tensor:
-        return self.B * ((rho / self.rho0) ** self.gamma - 1.0) + self.p_background
+        p = self.B * ((rho / self.rho0) ** self.gamma - 1.0) + self.p_background
+        return p if self.p_min is None else p.clamp(min=self.p_min)
 
     def sound_speed(self, rho: torch.Tensor, e: torch.Tensor | None = None) -> torch.Tensor:
         return self.c0 * (rho / self.rho0) ** (0.5 * (self.gamma - 1.0))

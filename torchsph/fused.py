@@ -5,7 +5,8 @@
           over the dense (N, K) neighbour layout), which every scene can use;
   fused   one C++/CUDA kernel (csrc/interactions.cu) that walks each particle's neighbour row
           once and sums Continuity, PressureGradient, ArtificialViscosity and DensityDiffusion
-          (whichever the scene declares), plus a second pass for the Adami wall pressure; Gravity
+          (whichever the scene declares; PressureGradient with or without kernel-gradient
+          correction), plus a second pass for the Adami wall pressure; Gravity
           is added on top. Same formulas as the pair path; tests/test_fused.py checks agreement.
           A scene with any other term (energy, viscosity, tensile correction, ...) raises.
   auto    fused where the scene's terms are all covered, pairs otherwise (the default).
@@ -29,7 +30,7 @@ from .state import Rates
 from .terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
 from .walls import AdamiWalls
 
-CONTINUITY, PRESSURE, AV, AV_WALLS, DD, DD_HYDRO = 1, 2, 4, 8, 16, 32
+CONTINUITY, PRESSURE, AV, AV_WALLS, DD, DD_HYDRO, KGC = 1, 2, 4, 8, 16, 32, 64
 KERNEL_IDS = {"cubic_spline": 0, "wendland_c2": 1}
 SUPPORTED = (Continuity, PressureGradient, ArtificialViscosity, DensityDiffusion, Gravity)
 _LOCK = threading.Lock()
@@ -136,7 +137,7 @@ class FusedWCSPH:
             if kind is Continuity:
                 kw["flags"] |= CONTINUITY
             elif kind is PressureGradient:
-                kw["flags"] |= PRESSURE
+                kw["flags"] |= PRESSURE | (KGC if term.kernel_correction else 0)
             elif kind is ArtificialViscosity:
                 kw["flags"] |= AV | (AV_WALLS if term.walls else 0)
                 kw.update(alpha=float(term.alpha), beta=float(term.beta))

@@ -93,16 +93,68 @@ class Continuity:
         return Rates(drho, None)
 
 
+def _inverse_small(M: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(inverse, determinant) of a batch of 1x1, 2x2 or 3x3 matrices (N, d, d), by the adjugate:
+    elementwise, no LAPACK call per batch (an inverse with det = 0 is garbage: mask it)."""
+    d = M.shape[-1]
+    if d == 1:
+        det = M[:, 0, 0]
+        return 1.0 / torch.where(det != 0, det, 1.0)[:, None, None], det
+    if d == 2:
+        a, b, c, e = M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1]
+        det = a * e - b * c
+        adj = torch.stack([torch.stack([e, -b], -1), torch.stack([-c, a], -1)], -2)
+    else:
+        adj = torch.stack([torch.cross(M[:, :, 1], M[:, :, 2], dim=-1),
+                           torch.cross(M[:, :, 2], M[:, :, 0], dim=-1),
+                           torch.cross(M[:, :, 0], M[:, :, 1], dim=-1)], -2)
+        det = (M[:, :, 0] * adj[:, 0, :]).sum(-1)
+    return adj / torch.where(det != 0, det, 1.0)[:, None, None], det
+
+
+def kernel_gradient_correction(s: ParticleState, pr: Pairs, min_moment: float = 0.9) -> torch.Tensor:
+    """Kernel-gradient correction matrix L_i (N, d, d) of Bonet & Lok (1999):
+    L_i = M_i^-1,  M_i = sum_j V_j (x_j - x_i) (x) grad_i W_ij = sum_j V_j (-F_ij) r_ij (x) r_ij,
+    so that sum_j V_j (f_j - f_i) L_i grad_i W_ij is exact for linear f. On a full, regular
+    support M_i = I in the continuum limit (the discrete lattice moment of Wendland C2 at
+    h = 1.3 dx is 0.974 I); on a half-truncated support (free surface) tr(M_i)/d is about 0.5.
+    Where tr(M_i)/d < ``min_moment`` (free surface, splashes) M_i is ill-conditioned and L_i = I.
+    Computed once per stage and shared through the Pairs cache."""
+    key = ("kgc", min_moment)
+    hit = pr._cache.get(key)
+    if hit is not None and hit[0] is s.pos and hit[1] is s.rho:
+        return hit[2]
+    d = s.pos.shape[1]
+    wv = pr.gather(s.m / s.rho) * -pr.F
+    M = torch.einsum("nk,nka,nkb->nab", wv, pr.r_ij, pr.r_ij)
+    eye = torch.eye(d, dtype=M.dtype, device=M.device).expand_as(M)
+    full = torch.diagonal(M, dim1=-2, dim2=-1).sum(-1) >= min_moment * d
+    L, det = _inverse_small(torch.where(full[:, None, None], M, eye))
+    L = torch.where((full & (det > 0))[:, None, None], L, eye)
+    pr._cache[key] = (s.pos, s.rho, L)
+    return L
+
+
 @dataclass(frozen=True)
 class PressureGradient:
     """Momentum equation, symmetric pressure term (report eq. 5; Monaghan 1992):
     dv_i/dt = - sum_j m_j (p_i/rho_i^2 + p_j/rho_j^2) grad_i W_ij.
-    Conserves linear momentum exactly (antisymmetric in i, j)."""
+    Conserves linear momentum exactly (antisymmetric in i, j).
+
+    ``kernel_correction=True`` uses the corrected gradient L_i grad_i W_ij (Bonet & Lok 1999; see
+    ``kernel_gradient_correction``): a linear pressure field, e.g. hydrostatic, is then balanced
+    exactly inside a regular particle set instead of to the lattice moment of the kernel (2.6 % for Wendland C2 at h = 1.3 dx),
+    at the price of exact momentum conservation (L_i != L_j)."""
+
+    kernel_correction: bool = False
 
     def __call__(self, s: ParticleState, pr: Pairs, t) -> Rates:
         pi = s.p / s.rho**2
         coef = pr.gather(s.m) * (pi[:, None] + pr.gather(pi)) * pr.F
-        return Rates(None, -pr.pair_sum(coef[..., None] * pr.r_ij))
+        a = -pr.pair_sum(coef[..., None] * pr.r_ij)
+        if self.kernel_correction:
+            a = (kernel_gradient_correction(s, pr) @ a[..., None])[..., 0]
+        return Rates(None, a)
 
 
 def monaghan_pi(s: ParticleState, pr: Pairs, alpha: float, beta: float, eps: float = 0.01) -> torch.Tensor:

@@ -5,7 +5,8 @@
 //     One pass over each particle's neighbour row computing the sum of the weakly-compressible
 //     terms of torchsph.terms selected by ``flags`` (bits: 1 Continuity, 2 PressureGradient,
 //     4 ArtificialViscosity, 8 ... with walls, 16 DensityDiffusion, 32 ... with the hydrostatic
-//     correction for ``gravity``), with the same formulas as the pair-sum (scatter-add) path,
+//     correction for ``gravity``, 64 kernel-gradient correction of the pressure term), with the
+//     same formulas as the pair-sum (scatter-add) path,
 //     on fluid rows; wall rows (ptype != 0) get zero rates (walls are fixed).
 //   adami_wall_pressure(pos, rho, p, ptype, idx, box, periodic, kernel, h, gravity) -> p_w
 //     Adami et al. (2012) eq. 27 for every wall row (ptype != 0); p itself on fluid rows;

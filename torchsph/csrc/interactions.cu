@@ -41,7 +41,8 @@ namespace torchsph_fused {
 
 constexpr int kMaxDim = 3;
 constexpr double kTail = 1e-6;  // torchsph.kernels.TAIL
-constexpr int CONTINUITY = 1, PRESSURE = 2, AV = 4, AV_WALLS = 8, DD = 16, DD_HYDRO = 32;
+constexpr int CONTINUITY = 1, PRESSURE = 2, AV = 4, AV_WALLS = 8, DD = 16, DD_HYDRO = 32, KGC = 64;
+constexpr double kMinMoment = 0.9;  // torchsph.terms.kernel_gradient_correction min_moment
 constexpr int FLUID = 0;
 
 template <typename T>
@@ -103,8 +104,38 @@ TSPH_HD void displacement(const T* pos, int64_t i, int64_t j, const Params<T>& P
   *r2 = s;
 }
 
-// Rates of particle i.
-template <typename T, int D, int KT>
+// L = M^-1 applied to a (in place) for the symmetric D x D moment matrix M (lower triangle
+// filled), when tr(M)/D >= kMinMoment and det(M) > 0; a is left as it is otherwise (L = I).
+template <typename T, int D>
+TSPH_HD void apply_kgc(const T (&M)[D][D], T* a) {
+  T tr = 0;
+#pragma unroll
+  for (int k = 0; k < D; ++k) tr += M[k][k];
+  if (!(tr >= T(kMinMoment) * T(D))) return;
+  if constexpr (D == 1) {
+    if (M[0][0] > T(0)) a[0] = a[0] / M[0][0];
+  } else if constexpr (D == 2) {
+    const T xx = M[0][0], xy = M[1][0], yy = M[1][1];
+    const T det = xx * yy - xy * xy;
+    if (!(det > T(0))) return;
+    const T ax = a[0], ay = a[1];
+    a[0] = (yy * ax - xy * ay) / det;
+    a[1] = (-xy * ax + xx * ay) / det;
+  } else {
+    const T xx = M[0][0], yx = M[1][0], yy = M[1][1], zx = M[2][0], zy = M[2][1], zz = M[2][2];
+    const T c00 = yy * zz - zy * zy, c01 = zy * zx - yx * zz, c02 = yx * zy - yy * zx;
+    const T c11 = xx * zz - zx * zx, c12 = yx * zx - xx * zy, c22 = xx * yy - yx * yx;
+    const T det = xx * c00 + yx * c01 + zx * c02;
+    if (!(det > T(0))) return;
+    const T ax = a[0], ay = a[1], az = a[2];
+    a[0] = (c00 * ax + c01 * ay + c02 * az) / det;
+    a[1] = (c01 * ax + c11 * ay + c12 * az) / det;
+    a[2] = (c02 * ax + c12 * ay + c22 * az) / det;
+  }
+}
+
+// Rates of particle i. KG: kernel-gradient-corrected pressure term (flag KGC; Bonet & Lok 1999).
+template <typename T, int D, int KT, bool KG>
 TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict__ vel, const T* __restrict__ rho,
                        const T* __restrict__ p, const T* __restrict__ cs, const T* __restrict__ m,
                        const int8_t* __restrict__ ptype, const int64_t* __restrict__ idx, const Params<T>& P,
@@ -122,9 +153,14 @@ TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict
   T v_i[D];
 #pragma unroll
   for (int a = 0; a < D; ++a) v_i[a] = vel[i * D + a];
-  T cont = 0, diff = 0, acc[D];
+  T cont = 0, diff = 0, acc[D], acc_p[D], M[D][D];
 #pragma unroll
-  for (int a = 0; a < D; ++a) acc[a] = 0;
+  for (int a = 0; a < D; ++a) {
+    acc[a] = 0;
+    acc_p[a] = 0;
+#pragma unroll
+    for (int b = 0; b < D; ++b) M[a][b] = 0;
+  }
   const int64_t* row = idx + i * P.K;
   for (int64_t k = 0; k < P.K; ++k) {
     const int64_t j = row[k];
@@ -142,7 +178,20 @@ TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict
     const bool fluid_j = ptype[j] == FLUID;
     if (flags & CONTINUITY) cont += m_j * F * vr;
     T coef = 0;  // pair coefficient of -F r_ij in dv_i
-    if (flags & PRESSURE) coef += m_j * (pi_i + p[j] / (rho_j * rho_j)) * F;
+    if (flags & PRESSURE) {
+      const T cp = m_j * (pi_i + p[j] / (rho_j * rho_j)) * F;
+      if (KG) {
+#pragma unroll
+        for (int a = 0; a < D; ++a) acc_p[a] -= cp * d[a];
+        const T wv = -(m_j / rho_j) * F;
+#pragma unroll
+        for (int a = 0; a < D; ++a)
+#pragma unroll
+          for (int b = 0; b <= a; ++b) M[a][b] += wv * d[a] * d[b];
+      } else {
+        coef += cp;
+      }
+    }
     if ((flags & AV) && (fluid_j || (flags & AV_WALLS))) {
       T mu = P.h * vr / (r2 + P.eps_h2);
       mu = mu < T(0) ? mu : T(0);
@@ -165,8 +214,9 @@ TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict
     }
   }
   drho_out[i] = cont + P.dd_coef * diff;
+  if (KG) apply_kgc<T, D>(M, acc_p);
 #pragma unroll
-  for (int a = 0; a < D; ++a) dv_out[i * D + a] = acc[a];
+  for (int a = 0; a < D; ++a) dv_out[i * D + a] = acc[a] + acc_p[a];
 }
 
 template <typename T, int D, int KT>
@@ -289,9 +339,14 @@ Rates wcsph_rates_cpu(const at::Tensor& pos_in, const at::Tensor& vel_in, const 
       constexpr int D = decltype(dtag)::value, KT = decltype(ktag)::value;
       at::parallel_for(0, N, 512, [&](int64_t b, int64_t e) {
         for (int64_t i = b; i < e; ++i)
-          wcsph_row<T, D, KT>(i, pos.data_ptr<T>(), vel.data_ptr<T>(), rho.data_ptr<T>(), p.data_ptr<T>(),
-                              cs.data_ptr<T>(), m.data_ptr<T>(), ptype.data_ptr<int8_t>(), idx.data_ptr<int64_t>(),
-                              P, drho.data_ptr<T>(), dv.data_ptr<T>());
+          if (P.flags & KGC)
+            wcsph_row<T, D, KT, true>(i, pos.data_ptr<T>(), vel.data_ptr<T>(), rho.data_ptr<T>(), p.data_ptr<T>(),
+                                      cs.data_ptr<T>(), m.data_ptr<T>(), ptype.data_ptr<int8_t>(),
+                                      idx.data_ptr<int64_t>(), P, drho.data_ptr<T>(), dv.data_ptr<T>());
+          else
+            wcsph_row<T, D, KT, false>(i, pos.data_ptr<T>(), vel.data_ptr<T>(), rho.data_ptr<T>(), p.data_ptr<T>(),
+                                       cs.data_ptr<T>(), m.data_ptr<T>(), ptype.data_ptr<int8_t>(),
+                                       idx.data_ptr<int64_t>(), P, drho.data_ptr<T>(), dv.data_ptr<T>());
       });
     });
   });
@@ -326,7 +381,7 @@ at::Tensor adami_wall_pressure_cpu(const at::Tensor& pos_in, const at::Tensor& r
 #ifndef TORCHSPH_CPU_ONLY
 constexpr int kThreads = 128;
 
-template <typename T, int D, int KT>
+template <typename T, int D, int KT, bool KG>
 __global__ void __launch_bounds__(kThreads) wcsph_kernel(const T* __restrict__ pos, const T* __restrict__ vel,
                                                           const T* __restrict__ rho, const T* __restrict__ p,
                                                           const T* __restrict__ cs, const T* __restrict__ m,
@@ -334,7 +389,7 @@ __global__ void __launch_bounds__(kThreads) wcsph_kernel(const T* __restrict__ p
                                                           const int64_t* __restrict__ idx, const Params<T> P,
                                                           T* __restrict__ drho, T* __restrict__ dv) {
   const int64_t i = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (i < P.N) wcsph_row<T, D, KT>(i, pos, vel, rho, p, cs, m, ptype, idx, P, drho, dv);
+  if (i < P.N) wcsph_row<T, D, KT, KG>(i, pos, vel, rho, p, cs, m, ptype, idx, P, drho, dv);
 }
 
 template <typename T, int D, int KT>
@@ -368,10 +423,14 @@ Rates wcsph_rates_cuda(const at::Tensor& pos_in, const at::Tensor& vel_in, const
                                        rho0, gravity);
     dispatch_dim_kernel(dim, kernel, [&](auto dtag, auto ktag) {
       constexpr int D = decltype(dtag)::value, KT = decltype(ktag)::value;
-      wcsph_kernel<T, D, KT><<<blocks, kThreads, 0, stream>>>(
-          pos.data_ptr<T>(), vel.data_ptr<T>(), rho.data_ptr<T>(), p.data_ptr<T>(), cs.data_ptr<T>(),
-          m.data_ptr<T>(), ptype.data_ptr<int8_t>(), idx.data_ptr<int64_t>(), P, drho.data_ptr<T>(),
-          dv.data_ptr<T>());
+      auto launch = [&](auto kg) {
+        wcsph_kernel<T, D, KT, decltype(kg)::value><<<blocks, kThreads, 0, stream>>>(
+            pos.data_ptr<T>(), vel.data_ptr<T>(), rho.data_ptr<T>(), p.data_ptr<T>(), cs.data_ptr<T>(),
+            m.data_ptr<T>(), ptype.data_ptr<int8_t>(), idx.data_ptr<int64_t>(), P, drho.data_ptr<T>(),
+            dv.data_ptr<T>());
+      };
+      if (P.flags & KGC) launch(std::true_type{});
+      else launch(std::false_type{});
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });

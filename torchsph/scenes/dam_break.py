@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 from ..config import ConfigError, require_positive
 from ..domain import Domain
@@ -44,6 +45,8 @@ class DamBreakConfig:
     g: float = 9.81  # m/s^2
     alpha: float = 0.02  # artificial viscosity
     delta: float = 0.1  # density diffusion
+    kernel_correction: bool = False  # Bonet-Lok corrected gradient in the pressure term (pairs path only)
+    p_min: Optional[float] = None  # Pa, tension cut-off of the EOS (None: tension allowed)
     wall_layers: int = 3
     frame_dt: float = 0.01  # s
 
@@ -67,7 +70,7 @@ def build(c: DamBreakConfig, solver) -> Scene:
     dx = c.H / c.H_over_dx
     h = solver.h_over_dx * dx
     layers = wall_layers(h, dx, c.wall_layers)
-    eos = Tait(rho0=c.rho0, c0=c.c0, gamma=c.gamma)
+    eos = Tait(rho0=c.rho0, c0=c.c0, gamma=c.gamma, p_min=c.p_min)
     fluid = lattice((0.0, 0.0), (c.column_length, c.H), dx)
     walls = tank_walls((0.0, 0.0), (c.tank_length, c.tank_height), dx, layers=layers, open_top=True)
     check_no_overlap(fluid, walls, dx)
@@ -76,7 +79,7 @@ def build(c: DamBreakConfig, solver) -> Scene:
     g = (0.0, -c.g)
     terms = (
         Continuity(),
-        PressureGradient(),
+        PressureGradient(kernel_correction=c.kernel_correction),
         ArtificialViscosity(alpha=c.alpha),
         DensityDiffusion(delta=c.delta, c0=c.c0, rho0=c.rho0, gravity=g),
         Gravity(g),

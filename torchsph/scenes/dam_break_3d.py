@@ -47,6 +47,7 @@ class DamBreak3DConfig:
     g: float = 9.81
     alpha: float = 0.02
     delta: float = 0.1
+    kernel_correction: bool = False  # Bonet-Lok corrected gradient in the pressure term
     frame_dt: float = 0.02
 
     @staticmethod
@@ -75,7 +76,7 @@ def build(c: DamBreak3DConfig, solver) -> Scene:
     p_hydro = c.rho0 * c.g * (H - fluid[:, 2])
     state = make_state(fluid, eos.density(p_hydro), eos, dx, walls, rho0=c.rho0)
     g = (0.0, 0.0, -c.g)
-    terms = (Continuity(), PressureGradient(), ArtificialViscosity(alpha=c.alpha),
+    terms = (Continuity(), PressureGradient(kernel_correction=c.kernel_correction), ArtificialViscosity(alpha=c.alpha),
              DensityDiffusion(delta=c.delta, c0=c0, rho0=c.rho0, gravity=g), Gravity(g))
     pad = (layers + 2) * dx
     # open top: spray may rise above the walls and fall back (see dam_break.py)

@@ -2,7 +2,8 @@
 
 Tank W x (H + freeboard) with open top, water depth H = 1 m, width W = 1 m (default), rho0 =
 1000 kg/m^3, g = 9.81 m/s^2, Tait EOS (gamma = 7, c0 = 10 sqrt(g H)), Adami dummy walls, fluid
-started at rest with the hydrostatic density. Terms: Continuity, PressureGradient,
+started at rest with the hydrostatic density. Terms: Continuity, PressureGradient (with the
+kernel-gradient correction by default: ``scene.kernel_correction=false`` for the plain form),
 ArtificialViscosity (alpha, fluid-fluid), DensityDiffusion (delta, with the hydrostatic
 correction), Gravity. ``resolution`` = particles across H. The long version runs to
 t sqrt(g/H) = 100 (t_end = 31.93 s): ``scene.t_star_end=100``; default t* = 10.
@@ -49,6 +50,7 @@ class HydrostaticConfig:
     g: float = 9.81
     alpha: float = 0.02
     delta: float = 0.1
+    kernel_correction: bool = True  # Bonet-Lok corrected gradient in the pressure term (halves the error)
     frame_t_star: float = 1.0  # frame interval in t* units
 
     @staticmethod
@@ -77,7 +79,7 @@ def build(c: HydrostaticConfig, solver) -> Scene:
     p_hydro = c.rho0 * c.g * (H - fluid[:, 1])
     state = make_state(fluid, eos.density(p_hydro), eos, dx, walls, rho0=c.rho0)
     g = (0.0, -c.g)
-    terms = [Continuity(), PressureGradient()]
+    terms = [Continuity(), PressureGradient(kernel_correction=c.kernel_correction)]
     if c.alpha > 0:
         terms.append(ArtificialViscosity(alpha=c.alpha))
     if c.delta > 0:
