@@ -113,7 +113,7 @@ def test_traceback_flag_shows_trace(tmp_path, monkeypatch, capsys):
 
 
 def test_blowup_exit_3_one_line(tmp_path, monkeypatch, capsys):
-    code, err = cli(SMALL + ["scene.t_end=0.02", "scene.frame_dt=0.005", "run.density_bounds=[0.9999,1.5]",
+    code, err = cli(SMALL + ["scene.t_end=0.02", "scene.frame_dt=0.005", "run.density_bounds=[0.9999,1.5]", "scene.tension=true",
                              f"output.dir={tmp_path / 'out'}"], monkeypatch, capsys, tmp_path)
     line = assert_one_line(code, err, 3, ["blow-up: density out of bounds at step", "particles affected",
                                           "last_good.pt"])

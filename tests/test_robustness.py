@@ -219,7 +219,7 @@ def test_csv_torn_row_is_skipped(tmp_path):
 # -- 3. blow-up and overflow ------------------------------------------------------------
 def test_blowup_saves_last_good_and_resumes(tmp_path):
     cfg = compose([*BASE[:1], "scene.t_end=0.02", *BASE[2:], "run.checkpoint_every=null",
-                   "run.density_bounds=[0.9999,1.5]"])
+                   "run.density_bounds=[0.9999,1.5]", "scene.tension=true"])  # tension: the density floor would keep rho >= rho0
     with pytest.raises(SimulationError) as ei:
         run(cfg, tmp_path)
     msg = str(ei.value)
@@ -233,7 +233,8 @@ def test_blowup_saves_last_good_and_resumes(tmp_path):
     assert len(read_csv_rows(tmp_path / "diagnostics.csv")) == lg["frames"]
     # the latest state is the last good one; with relaxed bounds the run goes on from it
     assert ckpt.latest(tmp_path) == tmp_path / "last_good.pt"
-    res = run(compose([*BASE[:1], "scene.t_end=0.02", *BASE[2:], "run.checkpoint_every=null", "run.resume=true"]),
+    res = run(compose([*BASE[:1], "scene.t_end=0.02", *BASE[2:], "run.checkpoint_every=null", "run.resume=true",
+                         "scene.tension=true"]),
               tmp_path)
     assert res.frames == 5
 

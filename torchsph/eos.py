@@ -17,13 +17,17 @@ class Tait:
     p = B ((rho/rho0)^gamma - 1) + p_background,  B = rho0 c0^2 / gamma;
     c = c0 (rho/rho0)^((gamma-1)/2).
     Tension cut-off (optional): with ``p_min`` set, p = max(p, p_min) (Pa), e.g. p_min = 0 for a
-    liquid that cannot hold tension at a free surface; off (None) by default."""
+    liquid that cannot hold tension at a free surface; off (None) by default. Density floor
+    (optional): with ``rho_min`` set (kg/m^3) the solver clamps the evolved density to it after
+    every stage (Solver.apply_eos), so that separating spray particles, which feel no pressure
+    under the cut-off, cannot expand without bound; off (None) by default."""
 
     rho0: float
     c0: float
     gamma: float = 7.0
     p_background: float = 0.0
     p_min: float | None = None
+    rho_min: float | None = None
 
     @property
     def B(self) -> float:

@@ -374,7 +374,11 @@ class Solver:
         return s.replace(**ch)
 
     def apply_eos(self, s: ParticleState) -> ParticleState:
-        """p and c from rho (and e): the EOS after an integrator's blend of stages."""
+        """p and c from rho (and e): the EOS after an integrator's blend of stages (the density
+        clamped first to the EOS's ``rho_min`` where it has one)."""
+        rho_min = getattr(self.scene.eos, "rho_min", None)
+        if rho_min is not None:
+            s = s.replace(rho=s.rho.clamp(min=rho_min))
         return s.replace(p=self.scene.eos.pressure(s.rho, s.e), cs=self.scene.eos.sound_speed(s.rho, s.e))
 
     def stable_dt(self, s: ParticleState, amax: torch.Tensor) -> torch.Tensor:

@@ -2,7 +2,12 @@
 
 Tank 5.366 H long (open top, walls 3 H high), water column 2 H long x H high at the left wall,
 H = 1 m, rho0 = 1000 kg/m^3, g = 9.81 m/s^2, Tait EOS (gamma = 7, c0 = 50 m/s), inviscid with
-artificial viscosity and density diffusion, dummy-particle walls. No energy equation.
+artificial viscosity (alpha = 0.01) and density diffusion (delta = 0.1), dummy-particle walls. No
+energy equation. The pressure term has the kernel-gradient correction (``kernel_correction``), and
+the water holds no tension (``tension=false``: p >= 0, rho >= rho0, as a free-surface liquid at
+ambient pressure; it removes the drag that a stretched tip otherwise feels): together they halve
+the surge-front lag at H/dx = 40 (docs/validation_dam_break.md). ``scene.kernel_correction=false
+scene.tension=true scene.alpha=0.02`` is the plain delta-SPH of the earlier runs.
 The fluid starts at rest in hydrostatic equilibrium, p = rho0 g (H - y).
 
 Diagnostics: ``front_x`` = largest x of a fluid particle (m); ``p_wall_P1`` = pressure on the
@@ -14,7 +19,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 from ..config import ConfigError, require_positive
 from ..domain import Domain
@@ -43,10 +47,10 @@ class DamBreakConfig:
     c0: float = 50.0  # m/s
     gamma: float = 7.0
     g: float = 9.81  # m/s^2
-    alpha: float = 0.02  # artificial viscosity
+    alpha: float = 0.01  # artificial viscosity
     delta: float = 0.1  # density diffusion
-    kernel_correction: bool = False  # Bonet-Lok corrected gradient in the pressure term (pairs path only)
-    p_min: Optional[float] = None  # Pa, tension cut-off of the EOS (None: tension allowed)
+    kernel_correction: bool = True  # Bonet-Lok corrected gradient in the pressure term
+    tension: bool = False  # False: no tension, p = max(p, 0) and rho = max(rho, rho0) after each stage
     wall_layers: int = 3
     frame_dt: float = 0.01  # s
 
@@ -70,7 +74,8 @@ def build(c: DamBreakConfig, solver) -> Scene:
     dx = c.H / c.H_over_dx
     h = solver.h_over_dx * dx
     layers = wall_layers(h, dx, c.wall_layers)
-    eos = Tait(rho0=c.rho0, c0=c.c0, gamma=c.gamma, p_min=c.p_min)
+    eos = Tait(rho0=c.rho0, c0=c.c0, gamma=c.gamma, p_min=None if c.tension else 0.0,
+               rho_min=None if c.tension else c.rho0)
     fluid = lattice((0.0, 0.0), (c.column_length, c.H), dx)
     walls = tank_walls((0.0, 0.0), (c.tank_length, c.tank_height), dx, layers=layers, open_top=True)
     check_no_overlap(fluid, walls, dx)
