@@ -287,7 +287,7 @@ def stage_split(H, device, repeats=20, solver_over=None):
     t_int = ranges.get("ts_interactions", 0.0)
     parts = {"neighbour_list": t_nl, "interactions": t_int, "update_and_control": max(total - t_nl - t_int, 0.0)}
     steps = r.step_count - 5
-    top = sorted(((getattr(e, tot_key, 0.0), e.key) for e in events if not e.key.startswith("ts_")), reverse=True)[:8]
+    top = sorted(((getattr(e, tot_key, 0.0), e.key) for e in events if not e.key.startswith("ts_")), reverse=True)[:15]
     rec = {"case": "stage_split", "device": device_name(device), "dim": 2, "particles": scene.state.n, "steps": steps,
            "wall_s": None, "particle_steps_per_s": None, "particle_evals_per_s": None,
            "interactions": sol.interactions, "source": "torch.profiler device time per step",
@@ -378,9 +378,6 @@ def main():
     if want("steps"):
         for H, n in [(49, 2000), (100, 2000), (199, 2000), (700, 300), (1400, 100)]:
             dam_break_steps(H, dev, n, gover, mem=True)
-    if want("nbrs"):
-        for H in (199, 700, 1400):
-            neighbour_builds(H, dev, ["torch", "cuda", "torch_cluster"])
     if want("case3"):
         for re_, skin, scope in ((1, 0.1, "rhs"), (1, 0.1, "step"), (10, 0.5, "rhs")):
             if scope == "step" and "case3_step" not in only and only:
@@ -392,6 +389,17 @@ def main():
                                   tag=f" Case3 (Table1) re{re_} {scope}")
             if rec:
                 rec["report_wall_s"] = 514.0
+    if want("nbrs"):
+        for H in (199, 700, 1400):
+            neighbour_builds(H, dev, ["torch", "cuda", "torch_cluster"])
+    if want("split"):
+        for H in (199, 700):
+            stage_split(H, dev, solver_over={**over, "compile": True})
+            stage_split(H, dev, solver_over={**over, "compile": True, "interactions": "pairs"})
+    if want("3d"):
+        dam_break_3d_steps(55, dev, 100, gover)
+    if want("pw"):
+        pressure_wave_steps(dev, 1200, gover)
     if want("large"):
         dam_break_steps(2236, dev, 30, gover, mem=True)  # ~1e7 particles: the linearity goal's top end
     if want("variants"):
@@ -405,14 +413,6 @@ def main():
     if want("front"):
         for H in (100, 199):
             dam_break_front(H, dev, gover)
-    if want("3d"):
-        dam_break_3d_steps(55, dev, 100, gover)
-    if want("pw"):
-        pressure_wave_steps(dev, 1200, gover)
-    if want("split"):
-        for H in (199, 700):
-            stage_split(H, dev, solver_over={**over, "compile": True})
-            stage_split(H, dev, solver_over={**over, "compile": True, "interactions": "pairs"})
     write(a.out, dev)
 
 

@@ -74,3 +74,26 @@ def test_wrong_stage_nodes_would_fail():
 def test_unknown_integrator():
     with pytest.raises(ValueError, match="unknown integrator"):
         make_integrator("leapfrog9")
+
+
+def test_blend_keeps_unchanged_fields_exactly_in_float32():
+    """A stage that leaves a field alone (walls; a fluid at rest) must not move it: 1/3 x + 2/3 x
+    rounds to x + 3e-5 for half of all float32 densities near 1000 kg/m^3 (a bias, not noise)."""
+    from torchsph.integrators import blend
+
+    g = torch.Generator().manual_seed(0)
+    rho = 1000.0 + 5.0 * torch.rand(20000, generator=g)
+    pos = torch.rand(20000, 2, generator=g) * 3.0
+    s = ParticleState(pos=pos, vel=torch.zeros_like(pos), rho=rho, p=torch.zeros_like(rho),
+                      cs=torch.ones_like(rho), m=torch.ones_like(rho), ptype=torch.zeros(20000, dtype=torch.int8),
+                      pid=torch.arange(20000))
+    naive = rho / 3.0 + rho * (2.0 / 3.0)
+    assert float((naive != rho).float().mean()) > 0.3  # what the textbook form does
+    for wa, wb in ((0.75, 0.25), (1.0 / 3.0, 2.0 / 3.0)):
+        out = blend(s, s, wa, wb)
+        assert torch.equal(out.rho, rho) and torch.equal(out.pos, pos)
+    b = s.replace(rho=rho + 0.01)
+    out = blend(s, b, 1.0 / 3.0, 2.0 / 3.0)
+    assert torch.allclose(out.rho.double(), rho.double() + 2.0 / 3.0 * 0.01, atol=1.3e-4)  # one ulp of 1000
+    with pytest.raises(ValueError):
+        blend(s, b, 0.5, 0.6)

@@ -90,6 +90,29 @@ def test_hydrostatic_kernel_gradient_correction_halves_the_pressure_error(tmp_pa
     assert med[True] < 0.6 * med[False]
 
 
+def test_hydrostatic_weight_reference():
+    """p_err_probe_w compares with the weight of the (compressed) water above each probe: at t = 0
+    the pressure is rho0 g (H - y) exactly, so the two references differ by the column's extra
+    weight, g int (rho - rho0) dy with the Tait density, here integrated numerically."""
+    from torchsph.app import build_scene
+    from torchsph.runner import Solver
+
+    cfg = compose(["scene=hydrostatic", "scene.resolution=20"] + BASE)
+    sc = build_scene(cfg)
+    sol = Solver(sc, cfg.solver, "cpu", torch.float64)
+    s = sol.initial_state()
+    d = sc.diagnostics(s, 0.0, sol.kernel, sol.h)
+    for k in ("p_rel_y20", "p_rel_y40", "p_rel_y70"):
+        assert abs(d[k]) < 1e-6, k
+    eos, H, g = sc.eos, 1.0, 9.81
+    u = np.linspace(0.0, 0.9 * H, 20001)  # depth below the surface, down to the y = 0.1 H probe
+    rho = eos.rho0 * (1.0 + eos.rho0 * g * u / eos.B) ** (1.0 / eos.gamma)
+    weight = g * float(np.sum(0.5 * (rho[1:] + rho[:-1]) * np.diff(u)))
+    expect = 1.0 - eos.rho0 * g * 0.9 * H / weight  # |p - p_w| / p_w at y = 0.1 H, the largest
+    assert expect == pytest.approx(0.0045, abs=0.0005)  # c0 = 10 sqrt(g H): 0.45 % at 0.9 H depth
+    assert d["p_err_probe_w"] == pytest.approx(expect, rel=0.02)
+
+
 def test_sod_shock_tube(tmp_path):
     res = _run(tmp_path, ["scene=shock_tube", "run=shock_tube", "scene.resolution=400"])
     for k in ("err_head_h", "err_contact_h", "err_shock_h"):

@@ -21,12 +21,21 @@ from .state import EVOLVED, ParticleState
 
 
 def blend(a: ParticleState, b: ParticleState, wa: float, wb: float) -> ParticleState:
-    """wa * a + wb * b on the evolved fields; other fields taken from b."""
+    """wa * a + wb * b (wa + wb = 1) on the evolved fields; other fields taken from b.
+
+    Evaluated as a + wb * (b - a): where b = a (wall particles, fields a stage leaves alone) the
+    result is a exactly, and elsewhere only the small increment is rounded. The textbook form
+    rounds both products of the large values: in float32, 1/3 rho + 2/3 rho != rho for half of
+    all densities near 1000 kg/m^3, by +3e-5 kg/m^3 on average (biased, not random), so a long
+    run drifted (the hydrostatic tank's pressure by +1 % of rho0 g H over 127,000 steps) and the
+    fixed wall particles crept."""
+    if abs(wa + wb - 1.0) > 1e-12:
+        raise ValueError(f"blend weights must sum to 1, got {wa} + {wb}")
     ch = {}
     for name in EVOLVED:
         x, y = getattr(a, name), getattr(b, name)
         if x is not None:
-            ch[name] = wa * x + wb * y
+            ch[name] = x + wb * (y - x)
     return b.replace(**ch)
 
 

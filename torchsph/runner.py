@@ -135,7 +135,9 @@ class _Graphs:
         self.last = {}
         self.pool = torch.cuda.graph_pool_handle()
         self.g_core = None
-        self.g_rebuild = None
+        self.g_both = None  # rebuild + step in one graph (one replay on rebuild steps)
+        self._live = None
+        self._live_out = False
 
     def matches(self, s, nbrs) -> bool:
         return (s.pos.shape == (self.N, self.d) and nbrs.max_neighbors == self.K and nbrs.cell_capacity == self.S
@@ -178,7 +180,33 @@ class _Graphs:
             self.t_stop.copy_(t_stop)
             L["t_stop"] = t_stop
 
-    def outputs(self, rebuilt: bool):
+    def live_views(self):
+        """The static buffers as a (state, list, ref, carry) tuple, made once: what a step returns
+        with ``live=True``. Valid until the next replay, which overwrites them in place."""
+        if self._live is None:
+            s = self.state_of(self.F, self.ptype, self.pid)
+            nb = NeighborList(self.idx, self.count, self.overflow, self.order, self.K, self.S)
+            carry = Carry(t=self.Cf[0], dt=self.Cf[1], step=self.Ci[0], flags=self.Ci[1], amax=self.Cf[2],
+                          bad_step=self.Ci[2])
+            self._live = (s, nb, self.ref, carry)
+        return self._live
+
+    def _remember(self, s, nb, ref, carry) -> None:
+        L = self.last
+        for name in ("pos", "vel", "rho", "p", "cs", "m", "e", "ptype", "pid"):
+            L[name] = getattr(s, name)
+        L["nbrs"], L["idx"], L["ref"] = nb, nb.idx, ref
+        L.update(t=carry.t, dt=carry.dt, amax=carry.amax, step=carry.step, flags=carry.flags, bad_step=carry.bad_step)
+
+    def outputs(self, rebuilt: bool, live: bool = False):
+        if live:
+            out = self.live_views()
+            self._remember(*out)
+            self._live_out = True
+            return out
+        if self._live_out:  # the last outputs were the buffers themselves: copy everything
+            rebuilt, self._live_out = True, False
+            self.last.pop("ptype", None)
         L = self.last
         F = self.F.clone()
         s_views = self.state_of(F, None, None)
@@ -248,24 +276,28 @@ class _Graphs:
             b.copy_(v)
         return g
 
-    def step(self, s, nbrs, ref_pos, carry, t_stop, rebuild: bool):
+    def _both_body(self) -> None:
+        self._rebuild_body()
+        self._core_body()
+
+    def step(self, s, nbrs, ref_pos, carry, t_stop, rebuild: bool, live: bool = False):
         self.load(s, nbrs, ref_pos, carry, t_stop)
+        if rebuild and self.sol.graph_rebuild:
+            if self.g_both is None:
+                try:
+                    self.g_both = self._capture(self._both_body)
+                except Exception as err:
+                    raise RuntimeError(f"capturing the neighbour rebuild ({self.sol.backend} backend) in a CUDA "
+                                       "graph failed; set solver.graph_rebuild=false to rebuild eagerly "
+                                       "between graph replays") from err
+            self.g_both.replay()
+            return self.outputs(rebuild, live)
         if rebuild:
-            if self.sol.graph_rebuild:
-                if self.g_rebuild is None:
-                    try:
-                        self.g_rebuild = self._capture(self._rebuild_body)
-                    except Exception as err:
-                        raise RuntimeError(f"capturing the neighbour rebuild ({self.sol.backend} backend) in a CUDA "
-                                           "graph failed; set solver.graph_rebuild=false to rebuild eagerly "
-                                           "between graph replays") from err
-                self.g_rebuild.replay()
-            else:
-                self._rebuild_body()
+            self._rebuild_body()
         if self.g_core is None:
             self.g_core = self._capture(self._core_body)
         self.g_core.replay()
-        return self.outputs(rebuild)
+        return self.outputs(rebuild, live)
 
 
 class Solver:
@@ -457,16 +489,19 @@ class Solver:
         return self.stable_dt(s, carry.amax)
 
     # -- one step --------------------------------------------------------------------------
-    def step(self, s: ParticleState, nbrs, ref_pos, carry: Carry, t_stop: torch.Tensor, rebuild: bool):
+    def step(self, s: ParticleState, nbrs, ref_pos, carry: Carry, t_stop: torch.Tensor, rebuild: bool,
+             live: bool = False):
         """One time step towards t_stop; returns (s, nbrs, ref_pos, carry). No host sync.
 
-        With CUDA graphs the step is one graph replay (two on rebuild steps) on static buffers;
-        the returned tensors are fresh copies, safe to keep."""
+        With CUDA graphs the step is one graph replay on static buffers; the returned tensors are
+        fresh copies, safe to keep, unless ``live``: then they are the static buffers themselves
+        (no copy at all), which the next step overwrites. A loop that passes each step's outputs
+        to the next step runs live and calls ``own`` on what it keeps."""
         if self.use_graphs:
             g = self._graphs
             if g is None or not g.matches(s, nbrs):
                 g = self._graphs = _Graphs(self, s, nbrs)
-            return g.step(s, nbrs, ref_pos, carry, t_stop, rebuild)
+            return g.step(s, nbrs, ref_pos, carry, t_stop, rebuild, live)
         if rebuild:
             s = s.replace(pos=self._wrap(s.pos))
             nbrs = self.search.update(s.pos, nbrs)
@@ -476,6 +511,13 @@ class Solver:
                           carry.amax, carry.bad_step)
         s_new, new = self._core_fn(s, nbrs, ref_pos, carry, t_stop)
         return s_new, nbrs, ref_pos, new
+
+    def own(self, s: ParticleState, nbrs, ref_pos, carry: Carry):
+        """Copies of what a ``live`` step returned (unchanged when it returned copies already)."""
+        g = self._graphs
+        if g is not None and g._live_out and g._live is not None and s is g._live[0]:
+            return g.outputs(True)
+        return s, nbrs, ref_pos, carry
 
     def _core(self, s: ParticleState, nbrs, ref_pos, carry: Carry, t_stop: torch.Tensor):
         """The step on a fixed neighbour list: dt, the integrator's stages, checks, carry update."""
@@ -570,8 +612,9 @@ class Runner:
             s, nbrs, ref, carry = self.s, self.nbrs, self.ref_pos, self.carry
             for _ in range(n):
                 rebuild = self.steps_run % sol.cfg.rebuild_every == 0
-                s, nbrs, ref, carry = sol.step(s, nbrs, ref, carry, t_stop, rebuild)
+                s, nbrs, ref, carry = sol.step(s, nbrs, ref, carry, t_stop, rebuild, live=True)
                 self.steps_run += 1
+            s, nbrs, ref, carry = sol.own(s, nbrs, ref, carry)
             host = torch.stack([carry.t, carry.dt, carry.step.double(), carry.flags.double(),
                                 carry.bad_step.double()]).cpu().tolist()
             flags = int(host[3])

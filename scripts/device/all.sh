@@ -1,7 +1,9 @@
 #!/bin/bash
 # Device calls (<= 10 min each). Usage: bash scripts/device/all.sh $OUT STEP [STEP ...]
+# BUDGET=s caps the whole call (each step's timeout is cut to what is left); bench takes what is
+# left minus BENCH_RESERVE unless BENCH_TMO is set.
 # Steps: tc_build (torch-cluster's radius op, in the background), check_fused, vdb3d, bench,
-# sw_db, sw_tg, sw_pw (GPU multiruns for scripts/speed_vs_error.py), check_e2e. Default: all, in that order.
+# sw_db, sw_tg, sw_pw (GPU multiruns for scripts/speed_vs_error.py), hydro, check_e2e. Default: all, in that order.
 # The device tool returns at most 8 files, so $OUT holds only the result files and logs.tar.gz,
 # which every step refreshes (all logs, CSVs, pictures and side files): whatever the call's time
 # limit cuts off, what ran so far comes back. A failed step prints its log's tail to stdout.
@@ -14,8 +16,13 @@ mkdir -p "$OUT" "$W"
 export PYTHONUNBUFFERED=1
 log() { echo "[$(date +%T)] $*"; }
 pack() { tar -czf "$OUT/logs.tar.gz.tmp" -C "$W" . 2>/dev/null && mv "$OUT/logs.tar.gz.tmp" "$OUT/logs.tar.gz"; }
+END=$((SECONDS + ${BUDGET:-100000}))  # BUDGET: seconds for the whole call; no step runs past it
+left() { echo $((END - SECONDS)); }
 step() {
-  local name=$1 tmo=$2; shift 2; log "START $name"
+  local name=$1 tmo=$2; shift 2
+  [ "$tmo" -gt "$(left)" ] && tmo=$(left)
+  [ "$tmo" -lt 15 ] && { log "SKIP $name (no time left)"; return; }
+  log "START $name (timeout ${tmo}s)"
   timeout "$tmo" "$@" > "$W/$name.log" 2>&1; local rc=$?
   echo "rc=$rc" >> "$W/$name.log"; log "END $name rc=$rc"
   [ $rc -ne 0 ] && { echo "---- tail of $name.log"; tail -40 "$W/$name.log"; echo "----"; }
@@ -40,7 +47,7 @@ vdb3d)
 bench)
   if [ -n "${TC_PID:-}" ]; then log "waiting for tc_build"; wait $TC_PID; tail -2 "$W/tc_build.log"; fi
   python -c "import torch_cluster, torch; print('torch_cluster', torch_cluster.__version__, torch_cluster.__file__)" 2>&1 | tail -1
-  step bench ${BENCH_TMO:-330} python scripts/bench.py --device cuda --out "$W" \
+  step bench ${BENCH_TMO:-$(( $(left) - ${BENCH_RESERVE:-0} ))} python scripts/bench.py --device cuda --out "$W" \
       --only ${BENCH_ONLY:-steps,case3,case3_step,large,variants,pw,3d,nbrs,split}
   keep benchmarks.json benchmarks.md ;;
 sw_db|sw_tg|sw_pw)  # speed_vs_error rows on the GPU (Hydra multiruns, default solver settings: compiled + graphs)
@@ -52,6 +59,9 @@ sw_db|sw_tg|sw_pw)  # speed_vs_error rows on the GPU (Hydra multiruns, default s
   sw_pw) step sw_pw ${SW_TMO:-200} python -m torchsph -m scene=pressure_wave scene.dx=0.001,0.0005,0.00025 $C \
       hydra.sweep.dir=$W/sw/pw ;;
   esac ;;
+hydro)  # the long hydrostatic tank at a resolution the CPU cannot afford (t* = 100)
+  step hydro ${HY_TMO:-150} python -m torchsph scene=hydrostatic scene.resolution=${HY_RES:-40} scene.t_star_end=100 \
+      device=cuda output.trajectory=false output.plots=false output.progress=false output.dir=$W/hydro ;;
 check_e2e)
   step check_e2e ${E2E_TMO:-200} python scripts/gpu_checks.py --out "$W" --t-end ${E2E_TEND:-0.9} --frames 9
   keep gpu_checks.json ;;

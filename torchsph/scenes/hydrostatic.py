@@ -12,7 +12,9 @@ Diagnostics: ``p_err_probe`` = max over 7 probes on the centre line x = W/2, y =
 |p_SPH - rho0 g (H - y)| / (rho0 g (H - y)) (Shepard-interpolated pressure; the 1 % criterion);
 ``p_err_max`` = max over fluid particles deeper than 0.2 H of |p - p_hyd| / (rho0 g H);
 ``n_outside`` = fluid particles outside the tank [0, W] x [0, inf) (must stay 0);
-``ke_norm`` = kinetic energy / (M g H) (must stay bounded, small); ``t_star`` = t sqrt(g/H).
+``ke_norm`` = kinetic energy / (M g H) (must stay bounded, small); ``t_star`` = t sqrt(g/H);
+``p_rel_y10`` ... ``p_rel_y70`` = the signed relative error at each probe; ``p_err_probe_w`` = as
+``p_err_probe`` against the weight of the water above the probe (compressed column, below).
 """
 from __future__ import annotations
 
@@ -89,6 +91,16 @@ def build(c: HydrostaticConfig, solver) -> Scene:
     domain = Domain((-pad, -pad), (W + pad, H + c.freeboard + pad))
     mass = float(state.m[state.ptype == FLUID].sum())
     pref = c.rho0 * c.g * H
+    # the weight of the water above depth d = H - y as the scene sets it up (density rho(rho0 g d)
+    # from the Tait EOS on a uniform lattice): p_w(d) = g int_0^d rho0 (1 + a u)^(1/gamma) du,
+    # a = rho0 g / B. It is 0.5 % above rho0 g d at the floor (the water is compressed), the
+    # equilibrium a compressible column with these masses settles to; reported beside the goal's
+    # incompressible rho0 g (H - y) as p_err_probe_w.
+    a_t = c.rho0 * c.g / eos.B
+    k_t = 1.0 + 1.0 / c.gamma
+
+    def weight_pressure(d):
+        return c.g * c.rho0 * ((1.0 + a_t * d) ** k_t - 1.0) / (a_t * k_t)
 
     def diagnostics(s, t, kernel, hh):
         fl = s.ptype == FLUID
@@ -101,7 +113,11 @@ def build(c: HydrostaticConfig, solver) -> Scene:
         x = s.pos[fl]
         out = (x[:, 0] < 0) | (x[:, 0] > W) | (x[:, 1] < 0)
         ke = float(0.5 * (s.m[fl].double() * (s.vel[fl].double() ** 2).sum(1)).sum())
-        return {"t_star": t / tscale, "p_err_probe": float(((pp - p_exact).abs() / p_exact).max()),
+        rel = (pp - p_exact) / p_exact
+        p_w = weight_pressure(H - pts[:, 1])
+        per_probe = {f"p_rel_y{round(100 * yy):02d}": float(r) for yy, r in zip(PROBE_Y, rel)}
+        return {"t_star": t / tscale, "p_err_probe": float(rel.abs().max()),
+                "p_err_probe_w": float(((pp - p_w).abs() / p_w).max()), **per_probe,
                 "p_err_max": float(((s.p[fl] - ph).abs()[deep]).max() / pref), "n_outside": int(out.sum()),
                 "ke_norm": ke / (mass * c.g * H)}
 
