@@ -26,9 +26,10 @@ def blend(a: ParticleState, b: ParticleState, wa: float, wb: float) -> ParticleS
     Evaluated as a + wb * (b - a): where b = a (wall particles, fields a stage leaves alone) the
     result is a exactly, and elsewhere only the small increment is rounded. The textbook form
     rounds both products of the large values: in float32, 1/3 rho + 2/3 rho != rho for half of
-    all densities near 1000 kg/m^3, by +3e-5 kg/m^3 on average (biased, not random), so a long
-    run drifted (the hydrostatic tank's pressure by +1 % of rho0 g H over 127,000 steps) and the
-    fixed wall particles crept."""
+    all densities near 1000 kg/m^3, by +3e-5 kg/m^3 on average (biased, not random), and a long
+    run drifted: the hydrostatic tank at H/40 in float32 to t* = 100 (127,000 steps) had a median
+    probe error of 1.9 % (max 4.8 %, growing) with the textbook form and has 1.1 % (max 1.9 %)
+    with this one, as in float64 (1.1 %, max 2.4 %)."""
     if abs(wa + wb - 1.0) > 1e-12:
         raise ValueError(f"blend weights must sum to 1, got {wa} + {wb}")
     ch = {}
