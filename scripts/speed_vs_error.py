@@ -11,7 +11,7 @@ loop from run_summary.json (written by every run) when present, else the time be
 diagnostics.csv (file modification times; includes the per-frame diagnostics); particle-steps
 = particles (run_summary.json, else counted by rebuilding the scene from config.yaml) x steps (last row).
 
-Error metrics: taylor_green |decay_rate_err|; dam_break: RMS over the frames with t* <= 2.3 of
+Error metrics: taylor_green max(|decay_rate_err|, max |ke_ratio - 1|); dam_break: RMS over the frames with t* <= 2.3 of
 (front_x - x_ref)/H against the H/400 WCSPH reference front (data file); pressure_wave: the largest
 max |p - p_exact| / A over the four probes before the first free-surface reflection reaches each
 (probes.csv against exact linear acoustics, ``validate_pressure_wave.analyse``); poiseuille
@@ -93,6 +93,11 @@ def collect(folders):
 
             pr = analyse(d)["probes"].values()
             err = max(v["max_err_before_over_A"] for v in pr if v["max_err_before_over_A"] is not None)
+        elif scene == "taylor_green" and "ke_ratio" in rows[-1]:
+            # the fitted decay rate alone misses a run that blows up late (its KE grows while the
+            # rate fitted over all frames still looks fine): take the worse of the two
+            ke = max(abs(float(r["ke_ratio"]) - 1.0) for r in rows if r["ke_ratio"] not in ("", "nan"))
+            err = max(abs(float(rows[-1]["decay_rate_err"])), ke)
         elif scene in LAST and LAST[scene] in rows[-1]:
             err = abs(float(rows[-1][LAST[scene]]))
         else:
@@ -146,7 +151,7 @@ def write_md(runs, path: Path, note: str = ""):
 
 
 METRICS = {"dam_break": "RMS of (front_x - x_ref)/H over t* <= 2.3 against the H/400 WCSPH reference front",
-           "taylor_green": "|b_fit/b - 1|, the decay rate fitted over the run",
+           "taylor_green": "the larger of |b_fit/b - 1| (the decay rate fitted over the run) and max over the frames of |KE/KE_exact - 1| (which catches a run that blows up late)",
            "pressure_wave": "max over the 4 probes of max |p - p_exact|/A before the first free-surface reflection",
            "poiseuille": "max |u - u_exact|/u_max at the end", "shock_tube": "rho L1", "hydrostatic": "p_err_max"}
 

@@ -51,3 +51,27 @@ def test_speed_vs_error_without_runs_says_so(tmp_path):
     p = subprocess.run([sys.executable, str(ROOT / "scripts" / "speed_vs_error.py"), str(tmp_path)], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert p.returncode != 0 and "no runs" in p.stderr
+
+
+def test_taylor_green_error_catches_a_late_blow_up(tg_sweep, tmp_path):
+    """A run whose kinetic energy grows in its last frames keeps a small fitted decay-rate error;
+    the speed-vs-error metric must not call it accurate."""
+    import csv
+    import shutil
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from speed_vs_error import collect
+
+    run = next(p.parent for p in sorted(tg_sweep.rglob("diagnostics.csv")))
+    bad = tmp_path / "bad"
+    shutil.copytree(run, bad)
+    with open(bad / "diagnostics.csv") as f:
+        rows = list(csv.DictReader(f))
+    rows[-1]["ke_ratio"] = "3.0"  # the vortex gained energy: unstable
+    with open(bad / "diagnostics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (good,), (worse,) = collect([run]), collect([bad])
+    assert good["error"] < 1.0
+    assert worse["error"] == pytest.approx(2.0)
