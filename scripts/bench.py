@@ -242,6 +242,8 @@ def neighbour_builds(H, device, backends, repeats=20):
         if v and raw:
             rec[f"speedup_{b}_vs_raw_radius_graph"] = round(raw / v, 2)
     RECORDS.append(rec)
+    if OUTDIR:  # written as it comes: a call cut off by its time limit keeps it
+        write(OUTDIR[0], device, quiet=True)
     log(f"neighbour build N={N}: {ms}, raw radius_graph {rec['ms_raw_radius_graph']} ms")
 
 
@@ -295,6 +297,8 @@ def stage_split(H, device, repeats=20, solver_over=None):
            "percent": {k: round(100 * v / max(total, 1e-30), 1) for k, v in parts.items()},
            "top_kernels_ms_per_step": {k[:60]: round(v / 1e3 / max(steps, 1), 4) for v, k in top}}
     RECORDS.append(rec)
+    if OUTDIR:  # written as it comes: a call cut off by its time limit keeps it
+        write(OUTDIR[0], device, quiet=True)
     log(f"stage split N={scene.state.n}: {rec['ms']} ms/step, {rec['percent']} %, top {rec['top_kernels_ms_per_step']}")
 
 
