@@ -100,12 +100,18 @@ def record(case, sol, N, steps, wall, **extra):
            "particle_steps_per_s": N * steps / wall, "particle_evals_per_s": sol.stages * N * steps / wall,
            "dtype": str(sol.dtype).replace("torch.", ""), "compiled": sol.compiled, "cuda_graphs": sol.use_graphs,
            "neighbors": sol.backend, "interactions": sol.interactions, "scope": sol.compile_scope, "rebuild_every": sol.cfg.rebuild_every, "skin_h": sol.cfg.skin, **extra}
-    RECORDS.append(rec)
-    if OUTDIR:
-        write(OUTDIR[0], sol.device, quiet=True)
+    keep(rec, sol.device)
     log(f"{case:28s} N={N:>9d} steps={steps:>6d} wall={wall:9.3f}s {rec['ms_per_step']:9.3f} ms/step "
         f"{rec['particle_evals_per_s']:.3g} evals/s  {extra}")
     return rec
+
+
+def keep(rec, device):
+    """Add a record and rewrite the output files at once: a run cut off by its time limit keeps
+    every record made so far."""
+    RECORDS.append(rec)
+    if OUTDIR:
+        write(OUTDIR[0], device, quiet=True)
 
 
 def device_name(dev):
@@ -241,9 +247,7 @@ def neighbour_builds(H, device, backends, repeats=20):
             rec[f"speedup_{b}_vs_radius_graph"] = round(ref / v, 2)
         if v and raw:
             rec[f"speedup_{b}_vs_raw_radius_graph"] = round(raw / v, 2)
-    RECORDS.append(rec)
-    if OUTDIR:  # written as it comes: a call cut off by its time limit keeps it
-        write(OUTDIR[0], device, quiet=True)
+    keep(rec, device)
     log(f"neighbour build N={N}: {ms}, raw radius_graph {rec['ms_raw_radius_graph']} ms")
 
 
@@ -296,9 +300,7 @@ def stage_split(H, device, repeats=20, solver_over=None):
            "ms": {k: round(v / 1e3 / max(steps, 1), 4) for k, v in parts.items()},
            "percent": {k: round(100 * v / max(total, 1e-30), 1) for k, v in parts.items()},
            "top_kernels_ms_per_step": {k[:60]: round(v / 1e3 / max(steps, 1), 4) for v, k in top}}
-    RECORDS.append(rec)
-    if OUTDIR:  # written as it comes: a call cut off by its time limit keeps it
-        write(OUTDIR[0], device, quiet=True)
+    keep(rec, device)
     log(f"stage split N={scene.state.n}: {rec['ms']} ms/step, {rec['percent']} %, top {rec['top_kernels_ms_per_step']}")
 
 

@@ -206,7 +206,6 @@ class _Graphs:
             return out
         if self._live_out:  # the last outputs were the buffers themselves: copy everything
             rebuilt, self._live_out = True, False
-            self.last.pop("ptype", None)
         L = self.last
         F = self.F.clone()
         s_views = self.state_of(F, None, None)
@@ -217,12 +216,11 @@ class _Graphs:
                                      self.K, self.S)
             L["idx"] = L["nbrs"].idx
         s = s_views.replace(ptype=L["ptype"], pid=L["pid"])
-        for name in ("pos", "vel", "rho", "p", "cs", "m", "e"):
-            L[name] = getattr(s, name)
         Cf, Ci = self.Cf.clone(), self.Ci.clone()
         carry = Carry(t=Cf[0], dt=Cf[1], step=Ci[0], flags=Ci[1], amax=Cf[2], bad_step=Ci[2])
-        L.update(t=carry.t, dt=carry.dt, amax=carry.amax, step=carry.step, flags=carry.flags, bad_step=carry.bad_step)
-        return s, L["nbrs"], L["ref"], carry
+        out = (s, L["nbrs"], L["ref"], carry)
+        self._remember(*out)
+        return out
 
     # -- the two step parts on the static buffers ----------------------------------------------
     def _rebuild_body(self) -> None:
@@ -515,7 +513,7 @@ class Solver:
     def own(self, s: ParticleState, nbrs, ref_pos, carry: Carry):
         """Copies of what a ``live`` step returned (unchanged when it returned copies already)."""
         g = self._graphs
-        if g is not None and g._live_out and g._live is not None and s is g._live[0]:
+        if g is not None and g._live_out and s is g._live[0]:
             return g.outputs(True)
         return s, nbrs, ref_pos, carry
 
