@@ -57,6 +57,7 @@ def sync(dev):
         torch.cuda.synchronize()
 
 
+TPR_SCOPE = os.environ.get("BENCH_TPR_SCOPE", "rhs")  # compile scope of the tpr runs
 GLOBAL_OVER: dict = {}  # set after a failed rebuild-graph capture: {"graph_rebuild": False}
 
 
@@ -100,6 +101,8 @@ def record(case, sol, N, steps, wall, **extra):
            "particle_steps_per_s": N * steps / wall, "particle_evals_per_s": sol.stages * N * steps / wall,
            "dtype": str(sol.dtype).replace("torch.", ""), "compiled": sol.compiled, "cuda_graphs": sol.use_graphs,
            "neighbors": sol.backend, "interactions": sol.interactions, "scope": sol.compile_scope, "rebuild_every": sol.cfg.rebuild_every, "skin_h": sol.cfg.skin, **extra}
+    if sol.interactions == "fused" and sol.device.type == "cuda":  # threads per row of the fused kernels
+        rec["fused_tpr"] = os.environ.get("TORCHSPH_FUSED_TPR") or "default"
     keep(rec, sol.device)
     log(f"{case:28s} N={N:>9d} steps={steps:>6d} wall={wall:9.3f}s {rec['ms_per_step']:9.3f} ms/step "
         f"{rec['particle_evals_per_s']:.3g} evals/s  {extra}")
@@ -352,7 +355,9 @@ def main():
     ap.add_argument("--quick", action="store_true", help="small sizes only (CPU checks)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs"))
     ap.add_argument("--only", default="", help="comma list: steps,variants,front,case3,large,3d,pw,nbrs,split (m1: only 1M fused+pairs; "
-                    "case3_step, case3_reuse: add those Case 3 variants when a list is given)")
+                    "case3_step, case3_reuse: add those Case 3 variants when a list is given; case3_nobase: skip the "
+                    "default Case 3 run; split_fused: profile the fused path only; steps_step: the steps sizes with "
+                    "compile_scope=step)")
     ap.add_argument("--rebuild-every", type=int, default=1)
     ap.add_argument("--skin", type=float, default=0.1)
     a = ap.parse_args()
@@ -390,18 +395,36 @@ def main():
                 continue
             if re_ == 10 and "case3_reuse" not in only and only:
                 continue
+            if scope == "rhs" and re_ == 1 and "case3_nobase" in only:
+                continue
             rec = dam_break_steps(199, dev, 40000, {**gover, "rebuild_every": re_, "skin": skin,
                                                     "compile_scope": scope},
                                   tag=f" Case3 (Table1) re{re_} {scope}")
             if rec:
                 rec["report_wall_s"] = 514.0
+    if "steps_step" in only:  # the smallest and 1M with the whole step compiled (compile_scope=step; ~1 min
+        for H, n in [(49, 2000), (700, 300)]:  # of compile per size; 86k is Case 3's case3_step)
+            dam_break_steps(H, dev, n, {**gover, "compile_scope": "step"}, tag=" step", mem=True)
+    if "tpr" in only:  # threads per neighbour row of the fused CUDA kernels ($TORCHSPH_FUSED_TPR)
+        saved = os.environ.get("TORCHSPH_FUSED_TPR")
+        for tpr in (1, 2, 4, 8):
+            os.environ["TORCHSPH_FUSED_TPR"] = str(tpr)  # read at capture
+            for H, n in [(199, 2000), (700, 300)]:
+                dam_break_steps(H, dev, n, {**gover, "compile_scope": TPR_SCOPE}, tag=f" tpr{tpr} {TPR_SCOPE}")
+            if "tpr3d" in only:
+                dam_break_3d_steps(55, dev, 100, {**gover, "compile_scope": TPR_SCOPE})
+        if saved is None:
+            os.environ.pop("TORCHSPH_FUSED_TPR", None)
+        else:
+            os.environ["TORCHSPH_FUSED_TPR"] = saved
     if want("nbrs"):
         for H in (199, 700, 1400):
             neighbour_builds(H, dev, ["torch", "cuda", "torch_cluster"])
     if want("split"):
         for H in (199, 700):
             stage_split(H, dev, solver_over={**over, "compile": True})
-            stage_split(H, dev, solver_over={**over, "compile": True, "interactions": "pairs"})
+            if "split_fused" not in only:
+                stage_split(H, dev, solver_over={**over, "compile": True, "interactions": "pairs"})
     if want("3d"):
         dam_break_3d_steps(55, dev, 100, gover)
     if want("pw"):

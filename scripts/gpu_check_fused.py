@@ -3,11 +3,14 @@
 
     python scripts/gpu_check_fused.py [--out DIR] [--device cuda]
 
-For the 2D dam break (H/dx = 30), the hydrostatic tank and the 3D dam break (6 across H), both
+For the 2D dam break (H/dx = 30), the hydrostatic tank (both forms of the density diffusion's
+hydrostatic correction) and the 3D dam break (6 across H), both
 kernels, float32 and float64: velocities perturbed by N(0, 0.3 m/s), densities by 1 %, then the
 wall pressure and the rates dρ/dt, dv/dt (fluid rows) from solver.interactions=fused and =pairs on the same
 neighbour list (and fused on the CPU for the same inputs). Pass: max |fused - pairs| / max |pairs|
-<= 1e-11 (float64), 2e-5 (float32). Writes DIR/gpu_check_fused.json; exit 1 on a failure.
+<= 1e-11 (float64), 2e-5 (float32). On a GPU every check runs for each --tpr (threads per
+neighbour row of the CUDA kernels, $TORCHSPH_FUSED_TPR; default 1,4). Writes
+DIR/gpu_check_fused.json; exit 1 on a failure.
 """
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ from torchsph.runner import Solver  # noqa: E402
 
 TOL = {torch.float64: 1e-11, torch.float32: 2e-5}
 SCENES = (["scene.H_over_dx=30"], ["scene=hydrostatic", "scene.resolution=20"],
+          ["scene=hydrostatic", "scene.resolution=20", "scene.dd_hydrostatic=local"],
           ["scene=dam_break_3d", "scene.resolution=6"])
 
 
@@ -46,10 +50,14 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--out", default=os.environ.get("OUT", "."))
+    ap.add_argument("--tpr", default="1,4",
+                    help="threads per neighbour row of the CUDA kernels to check ($TORCHSPH_FUSED_TPR), comma list")
     a = ap.parse_args()
     dev = torch.device(a.device)
     results, ok = [], True
-    for ov in SCENES:
+    tprs = [t for t in a.tpr.split(",") if t] if dev.type == "cuda" else ["1"]
+    for tpr, ov in [(t, o) for t in tprs for o in SCENES]:
+        os.environ["TORCHSPH_FUSED_TPR"] = tpr  # read at every launch
         for kernel in ("wendland_c2", "cubic_spline"):
             for dtype in (torch.float64, torch.float32):
                 pa, fu = solver(ov, "pairs", dev, dtype, kernel), solver(ov, "fused", dev, dtype, kernel)
@@ -65,7 +73,7 @@ def main():
                 sa, ra = pa._rhs(s, t, nb)
                 sb, rb = fu._rhs(s, t, nb)
                 fl = s.ptype == 0  # fluid rows (the fused kernel gives fixed walls zero rates)
-                rec = {"scene": ov[-1], "kernel": kernel, "dtype": str(dtype), "N": s.n, "K": nb.max_neighbors,
+                rec = {"scene": " ".join(ov), "tpr": int(tpr), "kernel": kernel, "dtype": str(dtype), "N": s.n, "K": nb.max_neighbors,
                        "p_wall": rel(sb.p, sa.p), "drho": rel(rb.drho_dt[fl], ra.drho_dt[fl]),
                        "dv": rel(rb.dv_dt[fl], ra.dv_dt[fl])}
                 if dev.type == "cuda":

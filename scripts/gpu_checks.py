@@ -61,11 +61,21 @@ def main():
     ap.add_argument("--t-end", type=float, default=0.3)
     ap.add_argument("--frames", type=int, default=6)
     ap.add_argument("--nb-timeout", type=float, default=400)
+    ap.add_argument("--paths", default="graphs,step,eager",
+                    help="GPU paths to compare with the CPU: graphs (compiled + CUDA graphs), step (the same "
+                         "with solver.compile_scope=step), eager")
+    ap.add_argument("--dtypes", default="float64,float32")
+    ap.add_argument("--no-neighbors", action="store_true", help="skip gpu_check_neighbors.py")
     a = ap.parse_args()
+    paths = {"graphs": ("gpu compiled+graphs", {"compile": True, "cuda_graphs": True, "compile_scope": "rhs"}),
+             "step": ("gpu compiled+graphs, compile_scope=step",
+                      {"compile": True, "cuda_graphs": True, "compile_scope": "step"}),
+             "eager": ("gpu eager", {"compile": False, "cuda_graphs": False})}
+    chosen = [paths[k] for k in a.paths.split(",") if k]
     res = {"checks": [], "neighbors": None}
     ok_all = True
     nb = os.path.join(os.path.dirname(os.path.abspath(__file__)), "gpu_check_neighbors.py")
-    if os.path.exists(nb):
+    if os.path.exists(nb) and not a.no_neighbors:
         try:
             p = subprocess.run([sys.executable, nb, "--quick", "--out", a.out], capture_output=True, text=True,
                                timeout=a.nb_timeout)
@@ -76,13 +86,18 @@ def main():
             res["neighbors"] = {"rc": None, "tail": f"timed out after {a.nb_timeout} s"}
             print("gpu_check_neighbors.py timed out", flush=True)
             ok_all = False
-    for dtype in (torch.float64, torch.float32):
+    os.makedirs(a.out, exist_ok=True)
+
+    def write():  # after every check: a time limit keeps what ran
+        with open(os.path.join(a.out, "gpu_checks.json"), "w") as f:
+            json.dump(res, f, indent=1)
+
+    for dtype in [getattr(torch, d) for d in a.dtypes.split(",") if d]:
         cpu, w_cpu, scene, n_cpu = dam_break_series("cpu", dtype, a.H, a.t_end, a.frames, {"compile": False})
         rgh = scene.rho0 * scene.meta["g"] * scene.meta["H"]
         tol_f = 1e-6 * scene.meta["H"] if dtype == torch.float64 else 0.5 * scene.dx
         tol_p = 1e-4 * rgh if dtype == torch.float64 else 0.05 * rgh
-        for name, over in (("gpu compiled+graphs", {"compile": True, "cuda_graphs": True}),
-                           ("gpu eager", {"compile": False, "cuda_graphs": False})):
+        for name, over in chosen:
             gpu, w_gpu, _, n_gpu = dam_break_series("cuda", dtype, a.H, a.t_end, a.frames, over)
             df = max(abs(x[1] - y[1]) for x, y in zip(cpu, gpu))
             dp = max(abs(x[2] - y[2]) for x, y in zip(cpu, gpu))
@@ -93,9 +108,8 @@ def main():
                    "ok": ok, "final_cpu": cpu[-1], "final_gpu": gpu[-1]}
             res["checks"].append(rec)
             print(json.dumps(rec), flush=True)
-    os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, "gpu_checks.json"), "w") as f:
-        json.dump(res, f, indent=1)
+            write()
+    write()
     print("ALL OK" if ok_all else "SOME CHECKS FAILED", flush=True)
     sys.exit(0 if ok_all else 1)
 

@@ -152,3 +152,17 @@ def test_bad_inputs_raise():
 def test_auto_picks_the_cpp_neighbour_backend_on_cpus():
     sol = _solver(["scene.H_over_dx=8"], "auto")
     assert sol.backend == "cpp" and sol.interactions == "fused"
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+def test_local_hydrostatic_density_diffusion_matches_pair_path(dtype):
+    """DensityDiffusion(hydrostatic="local"): the fused kernel's DD_LOCAL branch against the pair
+    path, and it changes the rates (the flag is not dropped)."""
+    ov = ["scene=hydrostatic", "scene.resolution=8", "scene.dd_hydrostatic=local"]
+    pa, fu = _solver(ov, "pairs", dtype), _solver(ov, "fused", dtype)
+    assert fu.fused is not None and fu.fused.flags & 128
+    _compare(pa, fu, dtype)
+    lin = _solver(ov[:-1], "fused", dtype)
+    s, nb = _perturbed(lin)
+    t = torch.zeros((), dtype=torch.float64)
+    assert _rel(lin._rhs(s, t, nb)[1].drho_dt, fu._rhs(s, t, nb)[1].drho_dt) > 1e-6

@@ -26,6 +26,18 @@ def _run(sol, steps=6):
     return r
 
 
+def _graphs_without_capture(monkeypatch):
+    """The CUDA-graph path on a CPU: each 'graph' replays by calling its body directly."""
+    from torchsph import runner as R
+
+    class Direct:
+        def __init__(self, body):
+            self.replay = body
+
+    monkeypatch.setattr(R._Graphs, "_capture", lambda self, body, warmup=2: Direct(body))
+    monkeypatch.setattr(R.torch.cuda, "graph_pool_handle", lambda: None)
+
+
 def test_compiled_step_matches_eager():
     a = _run(_solver(compile=False))
     b = _run(_solver(compile=True))
@@ -78,14 +90,7 @@ def test_mode_resolution_raises_instead_of_falling_back():
 def test_graph_buffer_bookkeeping_matches_eager(monkeypatch):
     """The CUDA-graph path's static buffers, packing, copies in/out and rebuild handling, with the
     capture replaced by direct calls (runs on a CPU): bit-identical to the eager path."""
-    from torchsph import runner as R
-
-    class Direct:
-        def __init__(self, body):
-            self.replay = body
-
-    monkeypatch.setattr(R._Graphs, "_capture", lambda self, body, warmup=2: Direct(body))
-    monkeypatch.setattr(R.torch.cuda, "graph_pool_handle", lambda: None)
+    _graphs_without_capture(monkeypatch)
     out = []
     for graphs in (False, True):
         sol = _solver(compile=False, skin=0.5, rebuild_every=3)
@@ -97,3 +102,26 @@ def test_graph_buffer_bookkeeping_matches_eager(monkeypatch):
     assert na == nb == 13 and float(ca.t) == float(cb.t)
     for f in ("pos", "vel", "rho", "p", "cs", "m", "pid", "ptype"):
         assert torch.equal(getattr(sa, f), getattr(sb, f)), f
+
+
+def test_whole_step_compile_of_graph_bodies_matches_eager(monkeypatch):
+    """compile_scope=step under CUDA graphs compiles the graph bodies whole (rebuild: wrap, list,
+    reorder; step: dt, RK stages, checks, packing into the static buffers). Run here with the
+    capture replaced by direct calls of the compiled bodies: the same steps as the eager path, to
+    round-off (float64)."""
+    _graphs_without_capture(monkeypatch)
+    out = []
+    for over in ({"compile": False}, {"compile": True, "compile_scope": "step"}):
+        sol = _solver(**over, skin=0.5, rebuild_every=3)
+        sol.use_graphs = sol.graph_rebuild = True
+        r = Runner(sol, sync_every=4, max_steps=10).start()
+        r.advance_to(1e9)
+        if over["compile"]:
+            g = sol._graphs
+            assert g._both_run is not g._both_body and g._core_run is not g._core_body  # the compiled bodies ran
+        out.append((r.frame_state(), r.carry, r.step_count))
+    (sa, ca, na), (sb, cb, nb) = out
+    assert na == nb == 10 and float(ca.t) == pytest.approx(float(cb.t), rel=1e-12)
+    assert torch.equal(sa.pid, sb.pid) and torch.equal(sa.ptype, sb.ptype)
+    for f in ("pos", "vel", "rho", "p"):
+        torch.testing.assert_close(getattr(sa, f), getattr(sb, f), rtol=1e-10, atol=1e-9)

@@ -132,3 +132,32 @@ def test_kernel_gradient_correction_balances_a_linear_pressure_exactly(kernel_na
     # at the free edge of the blob the correction switches itself off (L = I): no blow-up there
     edge = PressureGradient(kernel_correction=True)(s, make_pairs(s.pos, nbrs, kernel, H, dom), 0.0).dv_dt[~inner]
     assert torch.isfinite(edge).all()
+
+
+def test_local_hydrostatic_density_diffusion_vanishes_on_the_compressible_column():
+    """On the exact compressible Tait column, rho = rho0 (1 + (gamma - 1) g d / c0^2)^(1/(gamma - 1))
+    (d the depth; dp/dz = -rho g), the diffusion's interior rate is (nearly) zero with the local
+    hydrostatic correction and is not with the linearised one, whose slope rho0 g / c0^2 is that of
+    an incompressible column. Strongly compressed column: g H / c0^2 = 0.05."""
+    n_side, g, gamma = 20, 9.81, 7.0
+    Hc = n_side * DX
+    c0 = (g * Hc / 0.05) ** 0.5
+    eos = Tait(1000.0, c0, gamma)
+    pos = lattice((0.0, 0.0), (n_side * DX, Hc), DX)
+    d = Hc - pos[:, 1]
+    rho = 1000.0 * (1 + (gamma - 1) * g * d / c0**2) ** (1 / (gamma - 1))
+    n = pos.shape[0]
+    s = ParticleState(pos=pos, vel=torch.zeros(n, 2, dtype=torch.float64), rho=rho, p=eos.pressure(rho),
+                      cs=eos.sound_speed(rho), m=rho * DX**2, ptype=torch.zeros(n, dtype=torch.int8), pid=torch.arange(n))
+    dom = Domain((-1.0, -1.0), (3.0, 3.0))
+    nbrs = NeighborSearch(dom, 2 * H).allocate(pos)
+    s = s.permute(nbrs.order)
+    pr = make_pairs(s.pos, nbrs, make_kernel("wendland_c2", 2), H, dom)
+    inner = ((s.pos > 3 * DX) & (s.pos < (n_side - 3) * DX)).all(1)
+    rates = {}
+    for form in ("linear", "local"):
+        dd = DensityDiffusion(delta=0.1, c0=c0, rho0=1000.0, gravity=(0.0, -g), hydrostatic=form)
+        rates[form] = float(dd(s, pr, 0.0).drho_dt[inner].abs().max())
+    assert rates["local"] < 0.05 * rates["linear"], rates
+    with pytest.raises(ValueError, match="linear or local"):
+        DensityDiffusion(delta=0.1, c0=c0, rho0=1000.0, gravity=(0.0, -g), hydrostatic="exact")

@@ -150,3 +150,11 @@ def test_dam_break_3d_roof_closes_the_tank(roof):
     else:
         assert above.shape[0] == 0
         assert sc.domain.hi[2] > 2.0
+
+
+def test_hydrostatic_bad_density_diffusion_form_raises():
+    from torchsph.app import build_scene
+    from torchsph.config import ConfigError
+
+    with pytest.raises(ConfigError, match="dd_hydrostatic must be linear or local"):
+        build_scene(compose(["scene=hydrostatic", "scene.dd_hydrostatic=exact"] + BASE))

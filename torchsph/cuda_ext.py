@@ -89,6 +89,9 @@ def _build(cpu_only: bool) -> None:
 
 def load(cpu_only: bool = False):
     """Build (once, cached) and load the extension; returns the ``cell_list`` op overload packet."""
+    op = _OPS.get(cpu_only)  # loaded: no lock (also what torch.compile traces inside a compiled step)
+    if op is not None:
+        return op
     with _LOCK:
         if cpu_only in _OPS:
             return _OPS[cpu_only]

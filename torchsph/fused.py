@@ -30,7 +30,7 @@ from .state import Rates
 from .terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
 from .walls import AdamiWalls
 
-CONTINUITY, PRESSURE, AV, AV_WALLS, DD, DD_HYDRO, KGC = 1, 2, 4, 8, 16, 32, 64
+CONTINUITY, PRESSURE, AV, AV_WALLS, DD, DD_HYDRO, KGC, DD_LOCAL = 1, 2, 4, 8, 16, 32, 64, 128
 KERNEL_IDS = {"cubic_spline": 0, "wendland_c2": 1}
 SUPPORTED = (Continuity, PressureGradient, ArtificialViscosity, DensityDiffusion, Gravity)
 _LOCK = threading.Lock()
@@ -145,7 +145,7 @@ class FusedWCSPH:
                 kw["flags"] |= DD
                 kw.update(delta=float(term.delta), c0=float(term.c0), rho0=float(term.rho0))
                 if term.gravity is not None:
-                    kw["flags"] |= DD_HYDRO
+                    kw["flags"] |= DD_HYDRO | (DD_LOCAL if term.hydrostatic == "local" else 0)
                     kw["dd_gravity"] = tuple(float(x) for x in term.gravity)
             elif kind is Gravity:
                 kw["gravity"] = tuple(float(x) for x in term.g)

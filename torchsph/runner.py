@@ -138,6 +138,10 @@ class _Graphs:
         self.g_both = None  # rebuild + step in one graph (one replay on rebuild steps)
         self._live = None
         self._live_out = False
+        self._core_run, self._both_run = self._core_body, self._both_body
+        if sol.compiled and sol.compile_scope == "step":  # the bodies, packing included, compiled whole
+            self._core_run = torch.compile(self._core_body_raw, dynamic=False, fullgraph=True)
+            self._both_run = torch.compile(self._both_body_raw, dynamic=False, fullgraph=True)
 
     def matches(self, s, nbrs) -> bool:
         return (s.pos.shape == (self.N, self.d) and nbrs.max_neighbors == self.K and nbrs.cell_capacity == self.S
@@ -241,12 +245,16 @@ class _Graphs:
         self.Ci[1:2].copy_(self.Ci[1:2] | torch.where(nb.overflow, OVERFLOW, 0))
 
     def _core_body(self) -> None:
+        self._core_body_raw(self.sol._core_fn)
+
+    def _core_body_raw(self, core=None) -> None:
         sol = self.sol
+        core = sol._core if core is None else core
         s = self.state_of(self.F, self.ptype, self.pid)
         nbrs = NeighborList(self.idx, self.count, self.overflow, self.order, self.K, self.S)
         carry = Carry(t=self.Cf[0], dt=self.Cf[1], step=self.Ci[0], flags=self.Ci[1], amax=self.Cf[2],
                       bad_step=self.Ci[2])
-        s_new, c = sol._core_fn(s, nbrs, self.ref, carry, self.t_stop)
+        s_new, c = core(s, nbrs, self.ref, carry, self.t_stop)
         cols = [s_new.pos, s_new.vel, s_new.rho[:, None], s_new.p[:, None], s_new.cs[:, None], s_new.m[:, None]]
         if self.has_e:
             cols.append(s_new.e[:, None])
@@ -278,12 +286,16 @@ class _Graphs:
         self._rebuild_body()
         self._core_body()
 
+    def _both_body_raw(self) -> None:
+        self._rebuild_body()
+        self._core_body_raw()
+
     def step(self, s, nbrs, ref_pos, carry, t_stop, rebuild: bool, live: bool = False):
         self.load(s, nbrs, ref_pos, carry, t_stop)
         if rebuild and self.sol.graph_rebuild:
             if self.g_both is None:
                 try:
-                    self.g_both = self._capture(self._both_body)
+                    self.g_both = self._capture(self._both_run)
                 except Exception as err:
                     raise RuntimeError(f"capturing the neighbour rebuild ({self.sol.backend} backend) in a CUDA "
                                        "graph failed; set solver.graph_rebuild=false to rebuild eagerly "
@@ -293,7 +305,7 @@ class _Graphs:
         if rebuild:
             self._rebuild_body()
         if self.g_core is None:
-            self.g_core = self._capture(self._core_body)
+            self.g_core = self._capture(self._core_run)
         self.g_core.replay()
         return self.outputs(rebuild, live)
 
@@ -349,13 +361,18 @@ class Solver:
             self._advance = torch.compile(self.advance, dynamic=False, fullgraph=True)
             if self.scene.domain.any_periodic:
                 self._wrap = torch.compile(self.scene.domain.wrap, dynamic=False, fullgraph=True)
-        # compile scope "step": the whole fixed-list step (dt, RK stages, checks) as one graph
-        # (fewest kernels; longer compile); "rhs": right-hand side and stage update only
+        # compile scope "step": the whole step as one compiled graph -- dt, RK stages, checks and
+        # carry update, and under CUDA graphs also the rebuild (wrap, list, reorder) and the
+        # packing into the static buffers -- so that inductor fuses the many small elementwise
+        # ops and reductions that run eagerly under "rhs" (about 140 kernels per step on a GPU,
+        # the per-step floor at small N); longer compile. "rhs": right-hand side and stage update only.
         self.compile_scope = str(getattr(solver_cfg, "compile_scope", "rhs"))
         if self.compile_scope not in ("rhs", "step"):
             raise ValueError(f"solver.compile_scope must be rhs or step, got {self.compile_scope!r}")
         self._core_fn = self._core
         if self.compiled and self.compile_scope == "step":
+            # one compiled region, not nested ones: the parts run raw inside it
+            self.rhs_fn, self._advance, self._wrap = self._rhs, self.advance, self.scene.domain.wrap
             self._core_fn = torch.compile(self._core, dynamic=False, fullgraph=True)
         self._graphs = None
 

@@ -197,22 +197,39 @@ class ArtificialViscosity:
 @dataclass(frozen=True)
 class DensityDiffusion:
     """Density diffusion ("damping on mass conservation"), Molteni & Colagrossi (2009), with the
-    hydrostatic correction of Fourtakas et al. (2019) in its linearised form when gravity is given:
+    hydrostatic correction of Fourtakas et al. (2019) when gravity is given:
     d rho_i/dt += 2 delta h c0 sum_j (rho_j - rho_i - drho^H_ji) (-r_ij . grad_i W_ij)/(r_ij^2 + 0.01 h^2) V_j,
-    drho^H_ji = rho0 g . (x_j - x_i) / c0^2 (hydrostatic density difference; zero without gravity).
+    drho^H_ji the hydrostatic density difference (zero without gravity):
+      hydrostatic="linear"  rho0 g . (x_j - x_i) / c0^2 (the linearised form);
+      hydrostatic="local"   rho_ij g . (x_j - x_i) / c_ij^2, rho_ij = (rho_i + rho_j)/2,
+                            c_ij^2 = (c_i^2 + c_j^2)/2: the slope d rho/dz = rho g / c^2 that the
+                            momentum balance needs at the local density. The linear form targets
+                            rho0 g / c0^2 everywhere, 5 % steeper than that at the floor of a 1 m
+                            Tait column with c0 = 10 sqrt(g H); the two then fight and the column
+                            holds +0.3 % of rho0 g H too much pressure near the floor.
     Fluid-fluid pairs only; conserves mass (antisymmetric for equal volumes)."""
 
     delta: float
     c0: float
     rho0: float
     gravity: tuple[float, ...] | None = None
+    hydrostatic: str = "linear"
+
+    def __post_init__(self):
+        if self.hydrostatic not in ("linear", "local"):
+            raise ValueError(f"DensityDiffusion.hydrostatic must be linear or local, got {self.hydrostatic!r}")
 
     def __call__(self, s: ParticleState, pr: Pairs, t) -> Rates:
         rho_j = pr.gather(s.rho)
         drho = rho_j - s.rho[:, None]
         if self.gravity is not None:
             g = torch.tensor(self.gravity, dtype=s.pos.dtype, device=s.pos.device)
-            drho = drho + self.rho0 * _dot(pr.r_ij, g) / self.c0**2
+            if self.hydrostatic == "local":
+                c_j = pr.gather(s.cs)
+                c_i = s.cs[:, None]
+                drho = drho + _dot(pr.r_ij, g) * ((s.rho[:, None] + rho_j) / (c_i * c_i + c_j * c_j))
+            else:
+                drho = drho + self.rho0 * _dot(pr.r_ij, g) / self.c0**2
         fluid_pair = (s.ptype == FLUID)[:, None] & (pr.gather(s.ptype) == FLUID)
         r2 = pr.r * pr.r
         psi = torch.where(fluid_pair, drho * (-pr.F * r2) / (r2 + 0.01 * pr.h * pr.h), 0.0)

@@ -38,7 +38,8 @@ tc_build)  # ~1-2 min of nvcc; runs beside the correctness steps, finished befor
       > "$W/tc_build.log" 2>&1; echo "rc=$?" >> "$W/tc_build.log" ) &
   TC_PID=$! ;;
 check_fused)
-  step check_fused 150 python scripts/gpu_check_fused.py --out "$W"; keep gpu_check_fused.json ;;
+  step check_fused ${FUSED_TMO:-150} python scripts/gpu_check_fused.py --out "$W" --tpr ${FUSED_TPR:-1,2,4,8}
+  keep gpu_check_fused.json ;;
 vdb3d)
   step vdb3d ${V3D_TMO:-200} python scripts/validate_dam_break_3d.py --device cuda --resolutions ${V3D_RES:-20} \
       --t-end ${V3D_TEND:-1.5} --outdir /tmp/v3d --report "$W/validation_dam_break_3d"
@@ -61,9 +62,10 @@ sw_db|sw_tg|sw_pw)  # speed_vs_error rows on the GPU (Hydra multiruns, default s
   esac ;;
 hydro)  # the long hydrostatic tank at a resolution the CPU cannot afford (t* = 100)
   step hydro ${HY_TMO:-150} python -m torchsph scene=hydrostatic scene.resolution=${HY_RES:-40} scene.t_star_end=100 \
-      device=cuda output.trajectory=false output.plots=false output.progress=false output.dir=$W/hydro ;;
+      device=cuda output.trajectory=false output.plots=false output.progress=false output.dir=$W/hydro ${HY_ARGS:-} ;;
 check_e2e)
-  step check_e2e ${E2E_TMO:-200} python scripts/gpu_checks.py --out "$W" --t-end ${E2E_TEND:-0.9} --frames 9
+  step check_e2e ${E2E_TMO:-200} python scripts/gpu_checks.py --out "$W" --t-end ${E2E_TEND:-0.9} --frames 9 \
+      --paths ${E2E_PATHS:-graphs,step,eager} --dtypes ${E2E_DTYPES:-float64,float32} ${E2E_FLAGS:-}
   keep gpu_checks.json ;;
 esac; done
 log done

@@ -13,7 +13,8 @@
 //   ArtificialViscosity dv_i   += -m_j Pi_ij F r_ij, Pi_ij = (-alpha c_ij mu + beta mu^2)/rho_ij,
 //                       mu = min(h v_ij.r_ij/(r^2 + eps h^2), 0); fluid j only unless AV_WALLS
 //   DensityDiffusion    drho_i += 2 delta h c0 (rho_j - rho_i + rho0 g.r_ij/c0^2) (-F r^2)/(r^2 + 0.01 h^2)
-//                                  m_j/rho_j, fluid i and j only
+//                                  m_j/rho_j, fluid i and j only; DD_LOCAL: (rho_i + rho_j) g.r_ij /
+//                                  (c_i^2 + c_j^2) in place of rho0 g.r_ij/c0^2
 //   Adami walls         p_w = sum_f W (p_f + rho_f g.r_wf) / sum_f W over fluid neighbours f
 // Kernels exactly as torchsph/kernels.py (support 2h, tails within TAIL of the edge zeroed).
 #include <ATen/ATen.h>
@@ -23,6 +24,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
 #include <tuple>
 
 #ifndef TORCHSPH_CPU_ONLY
@@ -41,7 +43,8 @@ namespace torchsph_fused {
 
 constexpr int kMaxDim = 3;
 constexpr double kTail = 1e-6;  // torchsph.kernels.TAIL
-constexpr int CONTINUITY = 1, PRESSURE = 2, AV = 4, AV_WALLS = 8, DD = 16, DD_HYDRO = 32, KGC = 64;
+constexpr int CONTINUITY = 1, PRESSURE = 2, AV = 4, AV_WALLS = 8, DD = 16, DD_HYDRO = 32, KGC = 64,
+              DD_LOCAL = 128;
 constexpr double kMinMoment = 0.9;  // torchsph.terms.kernel_gradient_correction min_moment
 constexpr int FLUID = 0;
 
@@ -134,22 +137,24 @@ TSPH_HD void apply_kgc(const T (&M)[D][D], T* a) {
   }
 }
 
+// Partial sums of one neighbour row (or of a strided part of it: entries first, first + stride, ...).
+template <typename T, int D>
+struct RowSums {
+  T cont, diff, acc[D], acc_p[D], M[D][D];
+};
+
 // Rates of particle i. KG: kernel-gradient-corrected pressure term (flag KGC; Bonet & Lok 1999).
+// wcsph_row_part sums the row entries first, first + stride, ... into S (stride 1: the whole row,
+// what the CPU build and the one-thread-per-row kernel do); wcsph_row_finish turns complete sums
+// into the rates.
 template <typename T, int D, int KT, bool KG>
-TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict__ vel, const T* __restrict__ rho,
-                       const T* __restrict__ p, const T* __restrict__ cs, const T* __restrict__ m,
-                       const int8_t* __restrict__ ptype, const int64_t* __restrict__ idx, const Params<T>& P,
-                       T* __restrict__ drho_out, T* __restrict__ dv_out) {
+TSPH_HD void wcsph_row_part(int64_t i, int64_t first, int64_t stride, const T* __restrict__ pos,
+                            const T* __restrict__ vel, const T* __restrict__ rho, const T* __restrict__ p,
+                            const T* __restrict__ cs, const T* __restrict__ m, const int8_t* __restrict__ ptype,
+                            const int64_t* __restrict__ idx, const Params<T>& P, RowSums<T, D>& S) {
   const int flags = P.flags;
   const T rho_i = rho[i], p_i = p[i], cs_i = cs[i];
   const T pi_i = p_i / (rho_i * rho_i);
-  const bool fluid_i = ptype[i] == FLUID;
-  if (!fluid_i) {  // walls do not move: their rates are never used (Solver.advance masks them)
-    drho_out[i] = T(0);
-#pragma unroll
-    for (int a = 0; a < D; ++a) dv_out[i * D + a] = T(0);
-    return;
-  }
   T v_i[D];
 #pragma unroll
   for (int a = 0; a < D; ++a) v_i[a] = vel[i * D + a];
@@ -162,7 +167,7 @@ TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict
     for (int b = 0; b < D; ++b) M[a][b] = 0;
   }
   const int64_t* row = idx + i * P.K;
-  for (int64_t k = 0; k < P.K; ++k) {
+  for (int64_t k = first; k < P.K; k += stride) {
     const int64_t j = row[k];
     if (j >= P.N) break;  // rows are compact: the sentinel follows the last neighbour
     T d[D], r2;
@@ -204,7 +209,13 @@ TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict
     for (int a = 0; a < D; ++a) acc[a] -= coef * d[a];
     if ((flags & DD) && fluid_j) {
       T drho = rho_j - rho_i;
-      if (flags & DD_HYDRO) {
+      if (flags & DD_LOCAL) {  // rho_ij g.r_ij / c_ij^2 (DensityDiffusion hydrostatic="local")
+        T gr = 0;
+#pragma unroll
+        for (int a = 0; a < D; ++a) gr += d[a] * P.g[a];
+        const T c_j = cs[j];
+        drho += gr * ((rho_i + rho_j) / (cs_i * cs_i + c_j * c_j));
+      } else if (flags & DD_HYDRO) {  // rho0 g.r_ij / c0^2 (hydrostatic="linear")
         T gr = 0;
 #pragma unroll
         for (int a = 0; a < D; ++a) gr += d[a] * P.dd_hydro[a];
@@ -213,23 +224,55 @@ TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict
       diff += drho * (-F * r2) / (r2 + P.r2_floor) * m_j / rho_j;
     }
   }
-  drho_out[i] = cont + P.dd_coef * diff;
-  if (KG) apply_kgc<T, D>(M, acc_p);
+  S.cont = cont;
+  S.diff = diff;
 #pragma unroll
-  for (int a = 0; a < D; ++a) dv_out[i * D + a] = acc[a] + acc_p[a];
+  for (int a = 0; a < D; ++a) {
+    S.acc[a] = acc[a];
+    S.acc_p[a] = acc_p[a];
+#pragma unroll
+    for (int b = 0; b < D; ++b) S.M[a][b] = M[a][b];
+  }
+}
+
+template <typename T, int D, bool KG>
+TSPH_HD void wcsph_row_finish(int64_t i, RowSums<T, D>& S, const Params<T>& P, T* __restrict__ drho_out,
+                              T* __restrict__ dv_out) {
+  drho_out[i] = S.cont + P.dd_coef * S.diff;
+  if (KG) apply_kgc<T, D>(S.M, S.acc_p);
+#pragma unroll
+  for (int a = 0; a < D; ++a) dv_out[i * D + a] = S.acc[a] + S.acc_p[a];
+}
+
+template <typename T, int D>
+TSPH_HD void wall_rates(int64_t i, T* __restrict__ drho_out, T* __restrict__ dv_out) {
+  // walls do not move: their rates are never used (Solver.advance masks them)
+  drho_out[i] = T(0);
+#pragma unroll
+  for (int a = 0; a < D; ++a) dv_out[i * D + a] = T(0);
+}
+
+template <typename T, int D, int KT, bool KG>
+TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict__ vel, const T* __restrict__ rho,
+                       const T* __restrict__ p, const T* __restrict__ cs, const T* __restrict__ m,
+                       const int8_t* __restrict__ ptype, const int64_t* __restrict__ idx, const Params<T>& P,
+                       T* __restrict__ drho_out, T* __restrict__ dv_out) {
+  if (ptype[i] != FLUID) {
+    wall_rates<T, D>(i, drho_out, dv_out);
+    return;
+  }
+  RowSums<T, D> S;
+  wcsph_row_part<T, D, KT, KG>(i, 0, 1, pos, vel, rho, p, cs, m, ptype, idx, P, S);
+  wcsph_row_finish<T, D, KG>(i, S, P, drho_out, dv_out);
 }
 
 template <typename T, int D, int KT>
-TSPH_HD void wall_row(int64_t i, const T* __restrict__ pos, const T* __restrict__ rho, const T* __restrict__ p,
-                      const int8_t* __restrict__ ptype, const int64_t* __restrict__ idx, const Params<T>& P,
-                      T* __restrict__ out) {
-  if (ptype[i] == FLUID) {
-    out[i] = p[i];
-    return;
-  }
+TSPH_HD void wall_row_part(int64_t i, int64_t first, int64_t stride, const T* __restrict__ pos,
+                           const T* __restrict__ rho, const T* __restrict__ p, const int8_t* __restrict__ ptype,
+                           const int64_t* __restrict__ idx, const Params<T>& P, T* num_out, T* den_out) {
   T num = 0, den = 0;
   const int64_t* row = idx + i * P.K;
-  for (int64_t k = 0; k < P.K; ++k) {
+  for (int64_t k = first; k < P.K; k += stride) {
     const int64_t j = row[k];
     if (j >= P.N) break;
     if (ptype[j] != FLUID) continue;
@@ -244,6 +287,20 @@ TSPH_HD void wall_row(int64_t i, const T* __restrict__ pos, const T* __restrict_
     num += w * (p[j] + rho[j] * gr);
     den += w;
   }
+  *num_out = num;
+  *den_out = den;
+}
+
+template <typename T, int D, int KT>
+TSPH_HD void wall_row(int64_t i, const T* __restrict__ pos, const T* __restrict__ rho, const T* __restrict__ p,
+                      const int8_t* __restrict__ ptype, const int64_t* __restrict__ idx, const Params<T>& P,
+                      T* __restrict__ out) {
+  if (ptype[i] == FLUID) {
+    out[i] = p[i];
+    return;
+  }
+  T num, den;
+  wall_row_part<T, D, KT>(i, 0, 1, pos, rho, p, ptype, idx, P, &num, &den);
   out[i] = den > T(0) ? num / den : T(0);
 }
 
@@ -380,25 +437,103 @@ at::Tensor adami_wall_pressure_cpu(const at::Tensor& pos_in, const at::Tensor& r
 // -- CUDA -----------------------------------------------------------------------------------
 #ifndef TORCHSPH_CPU_ONLY
 constexpr int kThreads = 128;
+constexpr int kDefaultTPR[4] = {1, 1, 1, 1};  // by dimension; $TORCHSPH_FUSED_TPR overrides
 
-template <typename T, int D, int KT, bool KG>
+// TPR threads per row (1, 2, 4, 8 or 16, a divisor of the warp): lane l of a row's group sums the
+// entries l, l + TPR, ... and the group adds its partial sums with warp shuffles; lane 0 writes.
+// More threads in flight and coalesced reads of the row: what small N (few rows per SM) needs.
+template <typename T>
+__device__ __forceinline__ T group_sum(T v, int tpr) {
+  for (int off = tpr / 2; off > 0; off >>= 1) v += __shfl_down_sync(0xffffffffu, v, off, tpr);
+  return v;
+}
+
+template <typename T, int D, int KT, bool KG, int TPR>
 __global__ void __launch_bounds__(kThreads) wcsph_kernel(const T* __restrict__ pos, const T* __restrict__ vel,
                                                           const T* __restrict__ rho, const T* __restrict__ p,
                                                           const T* __restrict__ cs, const T* __restrict__ m,
                                                           const int8_t* __restrict__ ptype,
                                                           const int64_t* __restrict__ idx, const Params<T> P,
                                                           T* __restrict__ drho, T* __restrict__ dv) {
-  const int64_t i = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (i < P.N) wcsph_row<T, D, KT, KG>(i, pos, vel, rho, p, cs, m, ptype, idx, P, drho, dv);
+  const int64_t t = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
+  if constexpr (TPR == 1) {
+    if (t < P.N) wcsph_row<T, D, KT, KG>(t, pos, vel, rho, p, cs, m, ptype, idx, P, drho, dv);
+  } else {
+    const int64_t i = t / TPR;
+    const int lane = static_cast<int>(threadIdx.x % TPR);
+    const bool in = i < P.N;
+    const bool fluid = in && ptype[i] == FLUID;
+    RowSums<T, D> S;
+    S.cont = S.diff = T(0);
+#pragma unroll
+    for (int a = 0; a < D; ++a) {
+      S.acc[a] = S.acc_p[a] = T(0);
+#pragma unroll
+      for (int b = 0; b < D; ++b) S.M[a][b] = T(0);
+    }
+    if (fluid) wcsph_row_part<T, D, KT, KG>(i, lane, TPR, pos, vel, rho, p, cs, m, ptype, idx, P, S);
+    // every thread of the warp reaches the shuffles (no early return above)
+    S.cont = group_sum(S.cont, TPR);
+    S.diff = group_sum(S.diff, TPR);
+#pragma unroll
+    for (int a = 0; a < D; ++a) {
+      S.acc[a] = group_sum(S.acc[a], TPR);
+      if (KG) {
+        S.acc_p[a] = group_sum(S.acc_p[a], TPR);
+#pragma unroll
+        for (int b = 0; b <= a; ++b) S.M[a][b] = group_sum(S.M[a][b], TPR);
+      }
+    }
+    if (lane == 0 && in) {
+      if (fluid) wcsph_row_finish<T, D, KG>(i, S, P, drho, dv);
+      else wall_rates<T, D>(i, drho, dv);
+    }
+  }
 }
 
-template <typename T, int D, int KT>
+template <typename T, int D, int KT, int TPR>
 __global__ void __launch_bounds__(kThreads) wall_kernel(const T* __restrict__ pos, const T* __restrict__ rho,
                                                          const T* __restrict__ p, const int8_t* __restrict__ ptype,
                                                          const int64_t* __restrict__ idx, const Params<T> P,
                                                          T* __restrict__ out) {
-  const int64_t i = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (i < P.N) wall_row<T, D, KT>(i, pos, rho, p, ptype, idx, P, out);
+  const int64_t t = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
+  if constexpr (TPR == 1) {
+    if (t < P.N) wall_row<T, D, KT>(t, pos, rho, p, ptype, idx, P, out);
+  } else {
+    const int64_t i = t / TPR;
+    const int lane = static_cast<int>(threadIdx.x % TPR);
+    const bool in = i < P.N;
+    const bool wall = in && ptype[i] != FLUID;
+    T num = T(0), den = T(0);
+    if (wall) wall_row_part<T, D, KT>(i, lane, TPR, pos, rho, p, ptype, idx, P, &num, &den);
+    num = group_sum(num, TPR);
+    den = group_sum(den, TPR);
+    if (lane == 0 && in) out[i] = wall ? (den > T(0) ? num / den : T(0)) : p[i];
+  }
+}
+
+// Threads per row: $TORCHSPH_FUSED_TPR (1, 2, 4, 8, 16) when set, else the default for the
+// dimension (read at every launch, i.e. at capture time under CUDA graphs).
+inline int threads_per_row(int64_t dim) {
+  const char* env = std::getenv("TORCHSPH_FUSED_TPR");
+  if (env != nullptr && env[0] != '\0') {
+    const int v = std::atoi(env);
+    TORCH_CHECK(v == 1 || v == 2 || v == 4 || v == 8 || v == 16,
+                "TORCHSPH_FUSED_TPR must be 1, 2, 4, 8 or 16, got '", env, "'");
+    return v;
+  }
+  return kDefaultTPR[dim];
+}
+
+template <typename F>
+void dispatch_tpr(int tpr, F&& f) {
+  switch (tpr) {
+    case 1: f(std::integral_constant<int, 1>{}); break;
+    case 2: f(std::integral_constant<int, 2>{}); break;
+    case 4: f(std::integral_constant<int, 4>{}); break;
+    case 8: f(std::integral_constant<int, 8>{}); break;
+    default: f(std::integral_constant<int, 16>{}); break;
+  }
 }
 
 Rates wcsph_rates_cuda(const at::Tensor& pos_in, const at::Tensor& vel_in, const at::Tensor& rho_in,
@@ -416,21 +551,25 @@ Rates wcsph_rates_cuda(const at::Tensor& pos_in, const at::Tensor& vel_in, const
   at::Tensor drho = at::empty({N}, pos.options()), dv = at::empty({N, dim}, pos.options());
   if (N == 0) return {drho, dv};
   cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
-  const unsigned blocks = static_cast<unsigned>((N + kThreads - 1) / kThreads);
+  const int tpr = threads_per_row(dim);
+  const unsigned blocks = static_cast<unsigned>((N * tpr + kThreads - 1) / kThreads);
   AT_DISPATCH_FLOATING_TYPES(pos.scalar_type(), "wcsph_rates_cuda", [&] {
     using T = scalar_t;
     const Params<T> P = make_params<T>(N, K, dim, box, periodic, kernel, h, flags, alpha, beta, eps, delta, c0,
                                        rho0, gravity);
     dispatch_dim_kernel(dim, kernel, [&](auto dtag, auto ktag) {
       constexpr int D = decltype(dtag)::value, KT = decltype(ktag)::value;
-      auto launch = [&](auto kg) {
-        wcsph_kernel<T, D, KT, decltype(kg)::value><<<blocks, kThreads, 0, stream>>>(
-            pos.data_ptr<T>(), vel.data_ptr<T>(), rho.data_ptr<T>(), p.data_ptr<T>(), cs.data_ptr<T>(),
-            m.data_ptr<T>(), ptype.data_ptr<int8_t>(), idx.data_ptr<int64_t>(), P, drho.data_ptr<T>(),
-            dv.data_ptr<T>());
-      };
-      if (P.flags & KGC) launch(std::true_type{});
-      else launch(std::false_type{});
+      dispatch_tpr(tpr, [&](auto ttag) {
+        constexpr int TPR = decltype(ttag)::value;
+        auto launch = [&](auto kg) {
+          wcsph_kernel<T, D, KT, decltype(kg)::value, TPR><<<blocks, kThreads, 0, stream>>>(
+              pos.data_ptr<T>(), vel.data_ptr<T>(), rho.data_ptr<T>(), p.data_ptr<T>(), cs.data_ptr<T>(),
+              m.data_ptr<T>(), ptype.data_ptr<int8_t>(), idx.data_ptr<int64_t>(), P, drho.data_ptr<T>(),
+              dv.data_ptr<T>());
+        };
+        if (P.flags & KGC) launch(std::true_type{});
+        else launch(std::false_type{});
+      });
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });
@@ -450,15 +589,19 @@ at::Tensor adami_wall_pressure_cuda(const at::Tensor& pos_in, const at::Tensor& 
   at::Tensor out = at::empty({N}, pos.options());
   if (N == 0) return out;
   cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
-  const unsigned blocks = static_cast<unsigned>((N + kThreads - 1) / kThreads);
+  const int tpr = threads_per_row(dim);
+  const unsigned blocks = static_cast<unsigned>((N * tpr + kThreads - 1) / kThreads);
   AT_DISPATCH_FLOATING_TYPES(pos.scalar_type(), "adami_wall_pressure_cuda", [&] {
     using T = scalar_t;
     const Params<T> P = make_params<T>(N, K, dim, box, periodic, kernel, h, 0, 0, 0, 0, 0, 0, 0, gravity);
     dispatch_dim_kernel(dim, kernel, [&](auto dtag, auto ktag) {
       constexpr int D = decltype(dtag)::value, KT = decltype(ktag)::value;
-      wall_kernel<T, D, KT><<<blocks, kThreads, 0, stream>>>(pos.data_ptr<T>(), rho.data_ptr<T>(), p.data_ptr<T>(),
-                                                             ptype.data_ptr<int8_t>(), idx.data_ptr<int64_t>(), P,
-                                                             out.data_ptr<T>());
+      dispatch_tpr(tpr, [&](auto ttag) {
+        constexpr int TPR = decltype(ttag)::value;
+        wall_kernel<T, D, KT, TPR><<<blocks, kThreads, 0, stream>>>(pos.data_ptr<T>(), rho.data_ptr<T>(),
+                                                                    p.data_ptr<T>(), ptype.data_ptr<int8_t>(),
+                                                                    idx.data_ptr<int64_t>(), P, out.data_ptr<T>());
+      });
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });

@@ -5,7 +5,8 @@ Tank W x (H + freeboard) with open top, water depth H = 1 m, width W = 1 m (defa
 started at rest with the hydrostatic density. Terms: Continuity, PressureGradient (with the
 kernel-gradient correction by default: ``scene.kernel_correction=false`` for the plain form),
 ArtificialViscosity (alpha, fluid-fluid), DensityDiffusion (delta, with the hydrostatic
-correction), Gravity. ``resolution`` = particles across H. The long version runs to
+correction; ``scene.dd_hydrostatic=local`` for its local form), Gravity; ``scene.p_min`` sets a
+Tait tension cut-off. ``resolution`` = particles across H. The long version runs to
 t sqrt(g/H) = 100 (t_end = 31.93 s): ``scene.t_star_end=100``; default t* = 10.
 
 Diagnostics: ``p_err_probe`` = max over 7 probes on the centre line x = W/2, y = 0.1 ... 0.7 H, of
@@ -53,6 +54,8 @@ class HydrostaticConfig:
     alpha: float = 0.02
     delta: float = 0.1
     kernel_correction: bool = True  # Bonet-Lok corrected gradient in the pressure term (halves the error)
+    dd_hydrostatic: str = "linear"  # DensityDiffusion's hydrostatic correction: linear | local (see terms.py)
+    p_min: Optional[float] = None  # Pa: Tait tension cut-off (p = max(p, p_min)); None: off
     frame_t_star: float = 1.0  # frame interval in t* units
 
     @staticmethod
@@ -61,6 +64,8 @@ class HydrostaticConfig:
         require_positive(c, ("H", "width", "rho0", "c0_factor", "gamma", "g", "frame_t_star"))
         if c.alpha < 0 or c.delta < 0 or c.freeboard < 0:
             raise ConfigError("scene.alpha, scene.delta and scene.freeboard must be >= 0")
+        if c.dd_hydrostatic not in ("linear", "local"):
+            raise ConfigError(f"scene.dd_hydrostatic must be linear or local, got {c.dd_hydrostatic!r}")
         if c.t_star_end is not None and not c.t_star_end > 0:
             raise ConfigError(f"scene.t_star_end must be positive, got {c.t_star_end}")
 
@@ -74,7 +79,7 @@ def build(c: HydrostaticConfig, solver) -> Scene:
     tscale = math.sqrt(H / c.g)
     t_end = c.t_star_end * tscale if c.t_star_end is not None else c.t_end
     c0 = c.c0_factor * math.sqrt(c.g * H)
-    eos = Tait(rho0=c.rho0, c0=c0, gamma=c.gamma)
+    eos = Tait(rho0=c.rho0, c0=c0, gamma=c.gamma, p_min=c.p_min)
     fluid = lattice((0.0, 0.0), (W, H), dx)
     walls = tank_walls((0.0, 0.0), (W, H + c.freeboard), dx, layers=layers, open_top=True)
     check_no_overlap(fluid, walls, dx)
@@ -85,7 +90,7 @@ def build(c: HydrostaticConfig, solver) -> Scene:
     if c.alpha > 0:
         terms.append(ArtificialViscosity(alpha=c.alpha))
     if c.delta > 0:
-        terms.append(DensityDiffusion(delta=c.delta, c0=c0, rho0=c.rho0, gravity=g))
+        terms.append(DensityDiffusion(delta=c.delta, c0=c0, rho0=c.rho0, gravity=g, hydrostatic=c.dd_hydrostatic))
     terms.append(Gravity(g))
     pad = (layers + 2) * dx
     domain = Domain((-pad, -pad), (W + pad, H + c.freeboard + pad))
