@@ -407,7 +407,7 @@ def main():
             dam_break_steps(H, dev, n, {**gover, "compile_scope": "step"}, tag=" step", mem=True)
     if "tpr" in only:  # threads per neighbour row of the fused CUDA kernels ($TORCHSPH_FUSED_TPR)
         saved = os.environ.get("TORCHSPH_FUSED_TPR")
-        for tpr in (1, 2, 4, 8):
+        for tpr in (1, 4, 8, 2):
             os.environ["TORCHSPH_FUSED_TPR"] = str(tpr)  # read at capture
             for H, n in [(199, 2000), (700, 300)]:
                 dam_break_steps(H, dev, n, {**gover, "compile_scope": TPR_SCOPE}, tag=f" tpr{tpr} {TPR_SCOPE}")
