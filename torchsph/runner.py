@@ -140,8 +140,8 @@ class _Graphs:
         self._live_out = False
         self._core_run, self._both_run = self._core_body, self._both_body
         if sol.compiled and sol.compile_scope == "step":  # the bodies, packing included, compiled whole
-            self._core_run = torch.compile(self._core_body_raw, dynamic=False, fullgraph=True)
-            self._both_run = torch.compile(self._both_body_raw, dynamic=False, fullgraph=True)
+            self._core_run = torch.compile(self._core_body, dynamic=False, fullgraph=True)
+            self._both_run = torch.compile(self._both_body, dynamic=False, fullgraph=True)
 
     def matches(self, s, nbrs) -> bool:
         return (s.pos.shape == (self.N, self.d) and nbrs.max_neighbors == self.K and nbrs.cell_capacity == self.S
@@ -245,16 +245,13 @@ class _Graphs:
         self.Ci[1:2].copy_(self.Ci[1:2] | torch.where(nb.overflow, OVERFLOW, 0))
 
     def _core_body(self) -> None:
-        self._core_body_raw(self.sol._core_fn)
-
-    def _core_body_raw(self, core=None) -> None:
+        # the raw step (Solver._core): under compile_scope=step this whole body is what is compiled
         sol = self.sol
-        core = sol._core if core is None else core
         s = self.state_of(self.F, self.ptype, self.pid)
         nbrs = NeighborList(self.idx, self.count, self.overflow, self.order, self.K, self.S)
         carry = Carry(t=self.Cf[0], dt=self.Cf[1], step=self.Ci[0], flags=self.Ci[1], amax=self.Cf[2],
                       bad_step=self.Ci[2])
-        s_new, c = core(s, nbrs, self.ref, carry, self.t_stop)
+        s_new, c = sol._core(s, nbrs, self.ref, carry, self.t_stop)
         cols = [s_new.pos, s_new.vel, s_new.rho[:, None], s_new.p[:, None], s_new.cs[:, None], s_new.m[:, None]]
         if self.has_e:
             cols.append(s_new.e[:, None])
@@ -285,10 +282,6 @@ class _Graphs:
     def _both_body(self) -> None:
         self._rebuild_body()
         self._core_body()
-
-    def _both_body_raw(self) -> None:
-        self._rebuild_body()
-        self._core_body_raw()
 
     def step(self, s, nbrs, ref_pos, carry, t_stop, rebuild: bool, live: bool = False):
         self.load(s, nbrs, ref_pos, carry, t_stop)

@@ -141,10 +141,19 @@ TSPH_HD void apply_kgc(const T (&M)[D][D], T* a) {
 template <typename T, int D>
 struct RowSums {
   T cont, diff, acc[D], acc_p[D], M[D][D];
+  TSPH_HD void zero() {
+    cont = diff = T(0);
+#pragma unroll
+    for (int a = 0; a < D; ++a) {
+      acc[a] = acc_p[a] = T(0);
+#pragma unroll
+      for (int b = 0; b < D; ++b) M[a][b] = T(0);
+    }
+  }
 };
 
 // Rates of particle i. KG: kernel-gradient-corrected pressure term (flag KGC; Bonet & Lok 1999).
-// wcsph_row_part sums the row entries first, first + stride, ... into S (stride 1: the whole row,
+// wcsph_row_part adds the row entries first, first + stride, ... to S (stride 1: the whole row,
 // what the CPU build and the one-thread-per-row kernel do); wcsph_row_finish turns complete sums
 // into the rates.
 template <typename T, int D, int KT, bool KG>
@@ -158,14 +167,6 @@ TSPH_HD void wcsph_row_part(int64_t i, int64_t first, int64_t stride, const T* _
   T v_i[D];
 #pragma unroll
   for (int a = 0; a < D; ++a) v_i[a] = vel[i * D + a];
-  T cont = 0, diff = 0, acc[D], acc_p[D], M[D][D];
-#pragma unroll
-  for (int a = 0; a < D; ++a) {
-    acc[a] = 0;
-    acc_p[a] = 0;
-#pragma unroll
-    for (int b = 0; b < D; ++b) M[a][b] = 0;
-  }
   const int64_t* row = idx + i * P.K;
   for (int64_t k = first; k < P.K; k += stride) {
     const int64_t j = row[k];
@@ -181,18 +182,18 @@ TSPH_HD void wcsph_row_part(int64_t i, int64_t first, int64_t stride, const T* _
 #pragma unroll
     for (int a = 0; a < D; ++a) vr += (v_i[a] - vel[j * D + a]) * d[a];
     const bool fluid_j = ptype[j] == FLUID;
-    if (flags & CONTINUITY) cont += m_j * F * vr;
+    if (flags & CONTINUITY) S.cont += m_j * F * vr;
     T coef = 0;  // pair coefficient of -F r_ij in dv_i
     if (flags & PRESSURE) {
       const T cp = m_j * (pi_i + p[j] / (rho_j * rho_j)) * F;
       if (KG) {
 #pragma unroll
-        for (int a = 0; a < D; ++a) acc_p[a] -= cp * d[a];
+        for (int a = 0; a < D; ++a) S.acc_p[a] -= cp * d[a];
         const T wv = -(m_j / rho_j) * F;
 #pragma unroll
         for (int a = 0; a < D; ++a)
 #pragma unroll
-          for (int b = 0; b <= a; ++b) M[a][b] += wv * d[a] * d[b];
+          for (int b = 0; b <= a; ++b) S.M[a][b] += wv * d[a] * d[b];
       } else {
         coef += cp;
       }
@@ -206,7 +207,7 @@ TSPH_HD void wcsph_row_part(int64_t i, int64_t first, int64_t stride, const T* _
       coef += m_j * pi_ij * F;
     }
 #pragma unroll
-    for (int a = 0; a < D; ++a) acc[a] -= coef * d[a];
+    for (int a = 0; a < D; ++a) S.acc[a] -= coef * d[a];
     if ((flags & DD) && fluid_j) {
       T drho = rho_j - rho_i;
       if (flags & DD_LOCAL) {  // rho_ij g.r_ij / c_ij^2 (DensityDiffusion hydrostatic="local")
@@ -221,17 +222,8 @@ TSPH_HD void wcsph_row_part(int64_t i, int64_t first, int64_t stride, const T* _
         for (int a = 0; a < D; ++a) gr += d[a] * P.dd_hydro[a];
         drho += gr;
       }
-      diff += drho * (-F * r2) / (r2 + P.r2_floor) * m_j / rho_j;
+      S.diff += drho * (-F * r2) / (r2 + P.r2_floor) * m_j / rho_j;
     }
-  }
-  S.cont = cont;
-  S.diff = diff;
-#pragma unroll
-  for (int a = 0; a < D; ++a) {
-    S.acc[a] = acc[a];
-    S.acc_p[a] = acc_p[a];
-#pragma unroll
-    for (int b = 0; b < D; ++b) S.M[a][b] = M[a][b];
   }
 }
 
@@ -262,6 +254,7 @@ TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict
     return;
   }
   RowSums<T, D> S;
+  S.zero();
   wcsph_row_part<T, D, KT, KG>(i, 0, 1, pos, vel, rho, p, cs, m, ptype, idx, P, S);
   wcsph_row_finish<T, D, KG>(i, S, P, drho_out, dv_out);
 }
@@ -464,13 +457,7 @@ __global__ void __launch_bounds__(kThreads) wcsph_kernel(const T* __restrict__ p
     const bool in = i < P.N;
     const bool fluid = in && ptype[i] == FLUID;
     RowSums<T, D> S;
-    S.cont = S.diff = T(0);
-#pragma unroll
-    for (int a = 0; a < D; ++a) {
-      S.acc[a] = S.acc_p[a] = T(0);
-#pragma unroll
-      for (int b = 0; b < D; ++b) S.M[a][b] = T(0);
-    }
+    S.zero();
     if (fluid) wcsph_row_part<T, D, KT, KG>(i, lane, TPR, pos, vel, rho, p, cs, m, ptype, idx, P, S);
     // every thread of the warp reaches the shuffles (no early return above)
     S.cont = group_sum(S.cont, TPR);
