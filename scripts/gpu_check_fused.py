@@ -30,7 +30,7 @@ from torchsph.runner import Solver  # noqa: E402
 
 TOL = {torch.float64: 1e-11, torch.float32: 2e-5}
 SCENES = (["scene.H_over_dx=30"], ["scene=hydrostatic", "scene.resolution=20"],
-          ["scene=hydrostatic", "scene.resolution=20", "scene.dd_hydrostatic=local"],
+          ["scene=hydrostatic", "scene.resolution=20", "scene.dd_hydrostatic=linear"],
           ["scene=dam_break_3d", "scene.resolution=6"])
 
 

@@ -162,7 +162,7 @@ def test_local_hydrostatic_density_diffusion_matches_pair_path(dtype):
     pa, fu = _solver(ov, "pairs", dtype), _solver(ov, "fused", dtype)
     assert fu.fused is not None and fu.fused.flags & 128
     _compare(pa, fu, dtype)
-    lin = _solver(ov[:-1], "fused", dtype)
+    lin = _solver(ov[:-1] + ["scene.dd_hydrostatic=linear"], "fused", dtype)
     s, nb = _perturbed(lin)
     t = torch.zeros((), dtype=torch.float64)
     assert _rel(lin._rhs(s, t, nb)[1].drho_dt, fu._rhs(s, t, nb)[1].drho_dt) > 1e-6

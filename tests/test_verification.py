@@ -79,7 +79,7 @@ def test_hydrostatic_tank(tmp_path):
 def test_hydrostatic_kernel_gradient_correction_halves_the_pressure_error(tmp_path):
     """The plain symmetric pressure term settles ~3 % too high (the kernel's lattice moment, 0.974
     for Wendland C2 at h = 1.3 dx); the corrected one balances rho g. 10 across H to t* = 6
-    (measured: median probe error 1.7 % with the correction, 4.0 % without)."""
+    (measured: median probe error 0.94 % with the correction, 3.4 % without)."""
     med = {}
     for kgc in (True, False):
         res = _run(tmp_path / str(kgc), ["scene=hydrostatic", "scene.resolution=10", "scene.t_star_end=6",
@@ -88,6 +88,51 @@ def test_hydrostatic_kernel_gradient_correction_halves_the_pressure_error(tmp_pa
         assert int(res.diagnostics["n_outside"].max()) == 0
     assert med[True] < 0.03
     assert med[True] < 0.6 * med[False]
+
+
+def test_hydrostatic_local_density_diffusion_beats_the_textbook_setting(tmp_path):
+    """The scene's alpha 0.1, delta 0.4 and local hydrostatic correction against the textbook
+    alpha 0.02, delta 0.1, linear correction (10 across H to t* = 6, float64; measured median
+    probe error 0.94 % against 1.74 %): the stronger, local density diffusion holds the density on
+    the compressed column's profile, which removes most of the pressure deficit near the surface."""
+    med = {}
+    for name, ov in (("scene", []), ("textbook", ["scene.alpha=0.02", "scene.delta=0.1", "scene.dd_hydrostatic=linear"])):
+        res = _run(tmp_path / name, ["scene=hydrostatic", "scene.resolution=10", "scene.t_star_end=6"] + ov)
+        med[name] = float(np.median(res.diagnostics["p_err_probe"][1:]))
+        assert int(res.diagnostics["n_outside"].max()) == 0
+    assert med["scene"] < 0.013
+    assert med["scene"] < 0.7 * med["textbook"]
+
+
+def test_high_sound_speed_at_the_cfl_limit_needs_density_diffusion(tmp_path):
+    """The hard case of a large sound-speed ratio at the largest CFL the config accepts: c0 =
+    100 sqrt(g H), solver.cfl = 1, 8 across H to t* = 6 (3,696 steps, float64). With density
+    diffusion the tank holds (measured 2.4 %; the probe at y = 0.1 H sits 0.8 dx above the floor);
+    without it the continuity equation's density noise, times c0^2, wrecks the pressure (2.6 % at
+    t* = 3, 30 % at t* = 5, 95 % at t* = 6; 70 % median over t* 2-20 at 10 across:
+    docs/stability_cfl.md)."""
+    err = {}
+    for name, ov in (("scene", []), ("no_dd", ["scene.delta=0"])):
+        res = _run(tmp_path / name, ["scene=hydrostatic", "scene.resolution=8", "scene.t_star_end=6",
+                                     "scene.c0_factor=100", "solver.cfl=1.0"] + ov)
+        err[name] = _last(res, "p_err_probe")
+        assert int(res.diagnostics["n_outside"].max()) == 0
+    assert err["scene"] < 0.035
+    assert err["no_dd"] > 3 * err["scene"]
+
+
+def test_dam_break_at_the_cfl_limit_matches_the_small_step(tmp_path):
+    """A small CFL margin: the dam break at solver.cfl = 1 (dt 4x the default's) runs through the
+    right-wall impact (t* = 3, H/10) and its front stays within 0.01 H of the cfl = 0.25 run
+    (measured 0.004 H; docs/stability_cfl.md has H/20 to t* = 5.5)."""
+    fronts = {}
+    for cfl in (0.25, 1.0):
+        res = _run(tmp_path / str(cfl), ["scene=dam_break", "scene.H_over_dx=10", "scene.t_end=0.958",
+                                         f"solver.cfl={cfl}"])
+        fronts[cfl] = np.asarray(res.diagnostics["front_x"])
+    assert len(fronts[1.0]) == len(fronts[0.25])
+    assert float(np.abs(fronts[1.0] - fronts[0.25]).max()) < 0.01
+    assert fronts[1.0].max() > 5.3  # it reached the right wall (5.366 m)
 
 
 def test_hydrostatic_weight_reference():

@@ -4,8 +4,8 @@ Tank W x (H + freeboard) with open top, water depth H = 1 m, width W = 1 m (defa
 1000 kg/m^3, g = 9.81 m/s^2, Tait EOS (gamma = 7, c0 = 10 sqrt(g H)), Adami dummy walls, fluid
 started at rest with the hydrostatic density. Terms: Continuity, PressureGradient (with the
 kernel-gradient correction by default: ``scene.kernel_correction=false`` for the plain form),
-ArtificialViscosity (alpha, fluid-fluid), DensityDiffusion (delta, with the hydrostatic
-correction; ``scene.dd_hydrostatic=local`` for its local form), Gravity; ``scene.p_min`` sets a
+ArtificialViscosity (alpha = 0.1, fluid-fluid), DensityDiffusion (delta = 0.4, with the local
+hydrostatic correction; ``scene.dd_hydrostatic=linear`` for the linear form), Gravity; ``scene.p_min`` sets a
 Tait tension cut-off. ``resolution`` = particles across H. The long version runs to
 t sqrt(g/H) = 100 (t_end = 31.93 s): ``scene.t_star_end=100``; default t* = 10.
 
@@ -51,10 +51,12 @@ class HydrostaticConfig:
     c0_factor: float = 10.0  # c0 = c0_factor sqrt(g H)
     gamma: float = 7.0
     g: float = 9.81
-    alpha: float = 0.02
-    delta: float = 0.1
+    # alpha 0.1, delta 0.4 and the local hydrostatic correction hold the probes within 1 % to
+    # t* = 100 (docs/verification.md); the textbook alpha 0.02, delta 0.1, linear gives 1.1 % / 1.9 %.
+    alpha: float = 0.1
+    delta: float = 0.4
     kernel_correction: bool = True  # Bonet-Lok corrected gradient in the pressure term (halves the error)
-    dd_hydrostatic: str = "linear"  # DensityDiffusion's hydrostatic correction: linear | local (see terms.py)
+    dd_hydrostatic: str = "local"  # DensityDiffusion's hydrostatic correction: local | linear (see terms.py)
     p_min: Optional[float] = None  # Pa: Tait tension cut-off (p = max(p, p_min)); None: off
     frame_t_star: float = 1.0  # frame interval in t* units
 
