@@ -94,6 +94,14 @@ def hydrostatic(cfl, c0_factor, res, t_star, device, dtype, outdir, delta=None):
     return rec
 
 
+def _public(r):
+    return {k: v for k, v in r.items() if not k.startswith("_")}
+
+
+def _show(r):
+    print(json.dumps(_public(r)), flush=True)
+
+
 def _terms(r):
     return "scene default" if r.get("delta") is None else f"density diffusion delta = {r['delta']:g}"
 
@@ -193,26 +201,25 @@ def main(argv=None):
     records = []
     for cfl in cfls:
         records.append(dam_break(cfl, args.db_res, args.db_t_star, args.device, args.dtype, args.outdir))
-        print(json.dumps({k: v for k, v in records[-1].items() if not k.startswith("_")}), flush=True)
+        _show(records[-1])
     if args.without_dd:  # what the density diffusion does: the largest CFL without it
         records.append(dam_break(cfls[-1], args.db_res, args.db_t_star, args.device, args.dtype, args.outdir, delta=0))
-        print(json.dumps({k: v for k, v in records[-1].items() if not k.startswith("_")}), flush=True)
+        _show(records[-1])
     for c0 in args.c0_factor:
         for cfl in hy_cfls:
             records.append(hydrostatic(cfl, c0, args.hy_res, args.hy_t_star, args.device, args.dtype, args.outdir))
-            print(json.dumps({k: v for k, v in records[-1].items() if not k.startswith("_")}), flush=True)
+            _show(records[-1])
         if args.without_dd:
             records.append(hydrostatic(hy_cfls[-1], c0, args.hy_res, args.hy_t_star, args.device, args.dtype,
                                        args.outdir, delta=0))
-            print(json.dumps({k: v for k, v in records[-1].items() if not k.startswith("_")}), flush=True)
+            _show(records[-1])
     text = report(records, args, dev_name, torch.__version__)
     print(text)
     rep = Path(args.report)
     rep.parent.mkdir(parents=True, exist_ok=True)
     plot(records, rep.with_suffix(".png"))
     rep.with_suffix(".md").write_text(text + f"\n![P1 and hydrostatic error against time]({rep.with_suffix('.png').name})\n")
-    rep.with_suffix(".json").write_text(json.dumps([{k: v for k, v in r.items() if not k.startswith("_")}
-                                                    for r in records], indent=1))
+    rep.with_suffix(".json").write_text(json.dumps([_public(r) for r in records], indent=1))
 
 
 if __name__ == "__main__":

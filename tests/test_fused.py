@@ -54,6 +54,19 @@ def _compare(pa, fu, dtype, seed=0):
     assert not rb.drho_dt[~fl].any()
 
 
+def _check_flag(ov_on, ov_off, flag, dtype, field, min_change):
+    """The fused kernel's branch for ``flag`` (set by ``ov_on``) against the pair path, and the
+    branch changes ``field`` of the rates against ``ov_off`` by more than ``min_change`` (relative):
+    the flag is not silently dropped."""
+    pa, fu = _solver(ov_on, "pairs", dtype), _solver(ov_on, "fused", dtype)
+    assert fu.fused is not None and fu.fused.flags & flag
+    _compare(pa, fu, dtype)
+    off = _solver(ov_off, "fused", dtype)
+    s, nb = _perturbed(off)
+    t = torch.zeros((), dtype=torch.float64)
+    assert _rel(getattr(off._rhs(s, t, nb)[1], field), getattr(fu._rhs(s, t, nb)[1], field)) > min_change
+
+
 @pytest.mark.parametrize("ov", [["scene.H_over_dx=10"], ["scene=hydrostatic", "scene.resolution=8"],
                                 ["scene=dam_break_3d", "scene.resolution=3"]], ids=["dam_break", "hydrostatic", "3d"])
 @pytest.mark.parametrize("kernel", ["wendland_c2", "cubic_spline"])
@@ -71,14 +84,8 @@ def test_kernel_gradient_correction_matches_pair_path(ov, dtype):
     """PressureGradient(kernel_correction=True): the fused kernel's moment matrix, its inverse (by
     the adjugate, 2D and 3D) and the free-surface switch (tr M / d < 0.9 -> L = I) against the pair
     path's; and the correction changes the rates (it is not silently dropped)."""
-    ov = ov + ["scene.kernel_correction=true"]
-    pa, fu = _solver(ov, "pairs", dtype), _solver(ov, "fused", dtype)
-    assert fu.fused is not None and fu.fused.flags & 64
-    _compare(pa, fu, dtype)
-    plain = _solver(ov[:-1] + ["scene.kernel_correction=false"], "fused", dtype)
-    s, nb = _perturbed(plain)
-    t = torch.zeros((), dtype=torch.float64)
-    assert _rel(plain._rhs(s, t, nb)[1].dv_dt, fu._rhs(s, t, nb)[1].dv_dt) > 1e-3
+    _check_flag(ov + ["scene.kernel_correction=true"], ov + ["scene.kernel_correction=false"], 64, dtype,
+                "dv_dt", 1e-3)
 
 
 def test_periodic_minimum_image_and_wall_viscosity():
@@ -158,11 +165,6 @@ def test_auto_picks_the_cpp_neighbour_backend_on_cpus():
 def test_local_hydrostatic_density_diffusion_matches_pair_path(dtype):
     """DensityDiffusion(hydrostatic="local"): the fused kernel's DD_LOCAL branch against the pair
     path, and it changes the rates (the flag is not dropped)."""
-    ov = ["scene=hydrostatic", "scene.resolution=8", "scene.dd_hydrostatic=local"]
-    pa, fu = _solver(ov, "pairs", dtype), _solver(ov, "fused", dtype)
-    assert fu.fused is not None and fu.fused.flags & 128
-    _compare(pa, fu, dtype)
-    lin = _solver(ov[:-1] + ["scene.dd_hydrostatic=linear"], "fused", dtype)
-    s, nb = _perturbed(lin)
-    t = torch.zeros((), dtype=torch.float64)
-    assert _rel(lin._rhs(s, t, nb)[1].drho_dt, fu._rhs(s, t, nb)[1].drho_dt) > 1e-6
+    ov = ["scene=hydrostatic", "scene.resolution=8"]
+    _check_flag(ov + ["scene.dd_hydrostatic=local"], ov + ["scene.dd_hydrostatic=linear"], 128, dtype,
+                "drho_dt", 1e-6)

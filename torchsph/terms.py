@@ -194,6 +194,9 @@ class ArtificialViscosity:
         return Rates(None, -pr.pair_sum(coef[..., None] * pr.r_ij))
 
 
+HYDROSTATIC_FORMS = ("linear", "local")  # DensityDiffusion.hydrostatic
+
+
 @dataclass(frozen=True)
 class DensityDiffusion:
     """Density diffusion ("damping on mass conservation"), Molteni & Colagrossi (2009), with the
@@ -216,7 +219,7 @@ class DensityDiffusion:
     hydrostatic: str = "linear"
 
     def __post_init__(self):
-        if self.hydrostatic not in ("linear", "local"):
+        if self.hydrostatic not in HYDROSTATIC_FORMS:
             raise ValueError(f"DensityDiffusion.hydrostatic must be linear or local, got {self.hydrostatic!r}")
 
     def __call__(self, s: ParticleState, pr: Pairs, t) -> Rates:

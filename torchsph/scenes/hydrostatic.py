@@ -31,7 +31,7 @@ from ..eos import Tait
 from ..geometry import lattice, tank_walls, wall_layers
 from ..probes import interpolate
 from ..state import FLUID
-from ..terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
+from ..terms import HYDROSTATIC_FORMS, ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
 from ..walls import AdamiWalls
 from . import Scene, check_no_overlap, make_state, register
 
@@ -66,7 +66,7 @@ class HydrostaticConfig:
         require_positive(c, ("H", "width", "rho0", "c0_factor", "gamma", "g", "frame_t_star"))
         if c.alpha < 0 or c.delta < 0 or c.freeboard < 0:
             raise ConfigError("scene.alpha, scene.delta and scene.freeboard must be >= 0")
-        if c.dd_hydrostatic not in ("linear", "local"):
+        if c.dd_hydrostatic not in HYDROSTATIC_FORMS:
             raise ConfigError(f"scene.dd_hydrostatic must be linear or local, got {c.dd_hydrostatic!r}")
         if c.t_star_end is not None and not c.t_star_end > 0:
             raise ConfigError(f"scene.t_star_end must be positive, got {c.t_star_end}")
