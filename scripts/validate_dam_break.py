@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from torchsph.app import compose, run  # noqa: E402
 from torchsph.data import load_csv  # noqa: E402
+from torchsph.io import write_report  # noqa: E402
 
 T_CHECK = (0.5, 1.0, 1.5, 2.0)
 ARRIVAL_X = 5.35  # x_front / H defining the arrival at the right wall (as in the reference file)
@@ -119,12 +120,7 @@ def main(argv=None):
                 "p1": r.get("p1_rel_err", 1e9) <= GOALS["p1_rel"],
             }
             lines += ["", "Goals at H/dx = 80: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in met.items())]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    rep = Path(args.report)
-    rep.parent.mkdir(parents=True, exist_ok=True)
-    rep.with_suffix(".md").write_text(text)
-    rep.with_suffix(".json").write_text(json.dumps(records, indent=1))
+    write_report(args.report, "\n".join(lines) + "\n", records)
 
 
 if __name__ == "__main__":

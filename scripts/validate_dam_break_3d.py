@@ -30,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from torchsph.app import compose, run  # noqa: E402
 from torchsph.data import load_csv  # noqa: E402
+from torchsph.io import write_report  # noqa: E402
 
 H, G, RHO0 = 0.55, 9.81, 1000.0
 IMPACT_LEVEL = 0.3
@@ -106,12 +107,7 @@ def main(argv=None):
                          f"{r[f'{p}_impact_sim']:.3f} / {r[f'{p}_impact_exp']:.3f} | {r[f'{p}_peak_sim']:.3f} / "
                          f"{r[f'{p}_peak_exp']:.3f} | {r[f'{p}_plateau_sim']:.3f} / {r[f'{p}_plateau_exp']:.3f} | "
                          f"{r[f'{p}_rms']:.3f} |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    rep = Path(args.report)
-    rep.parent.mkdir(parents=True, exist_ok=True)
-    rep.with_suffix(".md").write_text(text)
-    rep.with_suffix(".json").write_text(json.dumps(records, indent=1))
+    rep = write_report(args.report, "\n".join(lines) + "\n", records)
     try:
         import matplotlib
 

@@ -18,7 +18,6 @@ error before the window, max KE / (M g H), particles outside. Prints a table and
 from __future__ import annotations
 
 import argparse
-import csv
 import datetime
 import json
 import platform
@@ -30,15 +29,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from torchsph.io import read_table, write_report  # noqa: E402
+
 PROBES = (10, 20, 30, 40, 50, 60, 70)  # y / H in %
 
 
 def read(outdir: Path):
-    path = outdir / "diagnostics.csv"
-    rows = list(csv.DictReader(path.open()))
-    if not rows:
-        raise ValueError(f"{path} holds no frame")
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    d = read_table(outdir / "diagnostics.csv")
+    if not d:
+        raise ValueError(f"{outdir / 'diagnostics.csv'} holds no frame")
+    return d
 
 
 def summary(d, t_from):
@@ -116,12 +116,7 @@ def main(argv=None):
                      f"{100 * r['frac_frames_above_1pct']:.1f} % | {su} | "
                      f"{', '.join(f'{v:+.2f}' for v in r['per_probe_median_pct'])} | {r['ke_norm_max']:.1e} | "
                      f"{r['n_outside_max']} |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    rep = Path(args.report)
-    rep.parent.mkdir(parents=True, exist_ok=True)
-    rep.with_suffix(".md").write_text(text)
-    rep.with_suffix(".json").write_text(json.dumps(records, indent=1))
+    write_report(args.report, "\n".join(lines) + "\n", records)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ CSV rows are appended with one write each; a torn last row (a kill mid-write) is
 from __future__ import annotations
 
 import csv
+import json
 import io
 import os
 import subprocess
@@ -55,6 +56,17 @@ def atomic_write_text(path: Path, text: str) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def write_report(report, text: str, records) -> Path:
+    """A benchmark or validation report: print ``text`` and write it to ``report``.md and
+    ``records`` to ``report``.json (atomically, folders made); returns the report path."""
+    print(text)
+    rep = Path(report)
+    rep.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(rep.with_suffix(".md"), text)
+    atomic_write_text(rep.with_suffix(".json"), json.dumps(records, indent=1))
+    return rep
 
 
 def fsync_path(path: Path) -> None:
