@@ -93,7 +93,7 @@ def main(argv=None):
         records.append(rec)
         print(json.dumps(rec), flush=True)
 
-    lines = [f"# 3D dam break with obstacle (SPHERIC Test 2) against Kleefsman et al. 2005",
+    lines = ["# 3D dam break with obstacle (SPHERIC Test 2) against Kleefsman et al. 2005",
              "", f"{datetime.date.today()}, {dev_name}, {args.dtype}, torch {torch.__version__}. Regenerate: "
              "`python scripts/validate_dam_break_3d.py " + " ".join(sys.argv[1:]) + "`", "",
              f"P/(rho g H) at the obstacle probes; impact = first t* with P > {IMPACT_LEVEL}; peak = max within 0.5 "

@@ -168,3 +168,29 @@ def test_local_hydrostatic_density_diffusion_matches_pair_path(dtype):
     ov = ["scene=hydrostatic", "scene.resolution=8"]
     _check_flag(ov + ["scene.dd_hydrostatic=local"], ov + ["scene.dd_hydrostatic=linear"], 128, dtype,
                 "drho_dt", 1e-6)
+
+
+@pytest.mark.parametrize("t_star", [0.0, 1.5, 3.0])
+def test_startup_damping_matches_pair_path_and_fades_out(t_star):
+    """StartupDamping (hydrostatic tank, scene.damp_t_star=2, damp_rate=3): fused and pair paths
+    agree, and both equal the undamped rates minus xi(t) v with xi = 3 sqrt(g/H) (1 + cos(pi t*/2))/2
+    before t* = 2 and exactly the undamped rates after it."""
+    import math
+
+    base = ["scene=hydrostatic", "scene.resolution=8"]
+    ov = base + ["scene.damp_t_star=2", "scene.damp_rate=3"]
+    pa, fu, off = _solver(ov, "pairs"), _solver(ov, "fused"), _solver(base, "fused")
+    assert fu.fused.damping is not None and off.fused.damping is None
+    s, nb = _perturbed(fu)
+    tscale = math.sqrt(1.0 / 9.81)
+    t = torch.tensor(t_star * tscale, dtype=torch.float64)
+    fl = s.ptype == 0
+    ra, rb, r0 = pa._rhs(s, t, nb)[1], fu._rhs(s, t, nb)[1], off._rhs(s, t, nb)[1]
+    assert _rel(rb.dv_dt[fl], ra.dv_dt[fl]) <= TOL[torch.float64]
+    xi = 3.0 / tscale * 0.5 * (1.0 + math.cos(math.pi * min(t_star / 2.0, 1.0)))
+    expected = r0.dv_dt - xi * s.vel
+    assert torch.allclose(rb.dv_dt[fl], expected[fl], rtol=1e-12, atol=1e-12 * float(r0.dv_dt.abs().max()))
+    if t_star >= 2.0:
+        assert torch.equal(rb.dv_dt[fl], r0.dv_dt[fl])
+    else:
+        assert _rel(rb.dv_dt[fl], r0.dv_dt[fl]) > 1e-3

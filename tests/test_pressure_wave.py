@@ -171,7 +171,7 @@ def test_pressure_wave_coarse_follows_exact(tmp_path):
     from torchsph.io import read_table
     from torchsph.scenes.pressure_wave import probe_reference
 
-    res = run(_compose(["scene.dx=0.001", "scene.t_end=1.8e-5", "output.progress=false"]), tmp_path, progress=False)
+    run(_compose(["scene.dx=0.001", "scene.t_end=1.8e-5", "output.progress=false"]), tmp_path, progress=False)
     d = read_table(tmp_path / "probes.csv")
     assert list(d) == ["time", "p_centre", "p_x25", "p_x45", "p_diag35"]
     assert len(d["time"]) > 30 and np.all(np.diff(d["time"]) > 0) and d["time"][-1] == pytest.approx(1.8e-5)

@@ -203,3 +203,11 @@ def test_hydrostatic_bad_density_diffusion_form_raises():
 
     with pytest.raises(ConfigError, match="dd_hydrostatic must be linear or local"):
         build_scene(compose(["scene=hydrostatic", "scene.dd_hydrostatic=exact"] + BASE))
+
+
+def test_hydrostatic_negative_damping_raises():
+    from torchsph.app import build_scene
+    from torchsph.config import ConfigError
+
+    with pytest.raises(ConfigError, match="damp_t_star and scene.damp_rate must be >= 0"):
+        build_scene(compose(["scene=hydrostatic", "scene.damp_t_star=-1"] + BASE))

@@ -6,8 +6,8 @@
   fused   one C++/CUDA kernel (csrc/interactions.cu) that walks each particle's neighbour row
           once and sums Continuity, PressureGradient, ArtificialViscosity and DensityDiffusion
           (whichever the scene declares; PressureGradient with or without kernel-gradient
-          correction), plus a second pass for the Adami wall pressure; Gravity
-          is added on top. Same formulas as the pair path; tests/test_fused.py checks agreement.
+          correction), plus a second pass for the Adami wall pressure; Gravity and StartupDamping
+          are added on top. Same formulas as the pair path; tests/test_fused.py checks agreement.
           A scene with any other term (energy, viscosity, tensile correction, ...) raises.
   auto    fused where the scene's terms are all covered, pairs otherwise (the default).
 
@@ -27,12 +27,12 @@ import torch
 
 from .cuda_ext import _CSRC, build_directory, cuda_arch_env
 from .state import Rates
-from .terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
+from .terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient, StartupDamping
 from .walls import AdamiWalls
 
 CONTINUITY, PRESSURE, AV, AV_WALLS, DD, DD_HYDRO, KGC, DD_LOCAL = 1, 2, 4, 8, 16, 32, 64, 128
 KERNEL_IDS = {"cubic_spline": 0, "wendland_c2": 1}
-SUPPORTED = (Continuity, PressureGradient, ArtificialViscosity, DensityDiffusion, Gravity)
+SUPPORTED = (Continuity, PressureGradient, ArtificialViscosity, DensityDiffusion, Gravity, StartupDamping)
 _LOCK = threading.Lock()
 _OPS: dict[bool, object] = {}
 
@@ -106,6 +106,7 @@ class FusedWCSPH:
     rho0: float = 0.0
     dd_gravity: tuple = ()
     gravity: tuple | None = None  # the Gravity term's g (added to dv/dt), None without it
+    damping: StartupDamping | None = None  # added to dv/dt like gravity (no pair sum)
     walls: AdamiWalls | None = None
     _g: dict = field(default_factory=dict, repr=False, compare=False)  # gravity on each (dtype, device)
 
@@ -149,6 +150,8 @@ class FusedWCSPH:
                     kw["dd_gravity"] = tuple(float(x) for x in term.gravity)
             elif kind is Gravity:
                 kw["gravity"] = tuple(float(x) for x in term.g)
+            elif kind is StartupDamping:
+                kw["damping"] = term
         b = scene.boundary
         if b is not None:
             if type(b) is not AdamiWalls:
@@ -157,8 +160,9 @@ class FusedWCSPH:
             kw["walls"] = b
         return cls(**kw)
 
-    def __call__(self, s, nbrs, ops):
-        """(state with the wall pressure set, Rates) for state ``s`` on neighbour list ``nbrs``."""
+    def __call__(self, s, nbrs, ops, t=None):
+        """(state with the wall pressure set, Rates) for state ``s`` on neighbour list ``nbrs`` at
+        stage time ``t`` (s; only StartupDamping reads it)."""
         idx = nbrs.idx
         if self.walls is not None:
             p_w = ops.adami_wall_pressure(s.pos, s.rho, s.p, s.ptype, idx, list(self.box), list(self.periodic),
@@ -170,6 +174,8 @@ class FusedWCSPH:
         if self.gravity is not None:
             dv = dv + (torch.tensor(self.gravity, dtype=dv.dtype, device=dv.device)
                        if torch.compiler.is_compiling() else self.gravity_tensor(dv))
+        if self.damping is not None:
+            dv = dv + self.damping.dv_dt(s.vel, t)
         return s, Rates(drho if self.flags & (CONTINUITY | DD) else None, dv)
 
 

@@ -388,7 +388,7 @@ class Solver:
     # -- physics ------------------------------------------------------------------------------
     def _rhs(self, s: ParticleState, t, nbrs):
         if self.fused is not None:
-            return self.fused(s, nbrs, self._fused_ops)
+            return self.fused(s, nbrs, self._fused_ops, t)
         pr = make_pairs(s.pos, nbrs, self.kernel, self.h, self.scene.domain)
         if self.scene.boundary is not None:
             s = self.scene.boundary(s, pr)

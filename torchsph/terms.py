@@ -252,6 +252,30 @@ class Gravity:
 
 
 @dataclass(frozen=True)
+class StartupDamping:
+    """Velocity damping over the start-up of a scene that begins at rest on a lattice:
+
+        dv_i/dt += - xi(t) v_i,   xi(t) = xi0 (1 + cos(pi t / t_damp)) / 2  for t < t_damp, 0 after,
+
+    xi0 in 1/s, t_damp in s. Particles placed on a square lattice are not in the discrete SPH
+    equilibrium: in the first seconds they rearrange, and the pressure rings while they do. The
+    damping lets them settle without ringing and fades out smoothly (no jolt at t_damp); from
+    t_damp on the scene is undamped. The classical settling of a tank at rest (dynamic
+    relaxation); only the hydrostatic tank uses it, and only on request."""
+
+    xi0: float
+    t_damp: float
+
+    def __call__(self, s: ParticleState, pr: Pairs, t) -> Rates:
+        return Rates(None, self.dv_dt(s.vel, t))
+
+    def dv_dt(self, vel: torch.Tensor, t) -> torch.Tensor:
+        t = torch.as_tensor(t, dtype=torch.float64, device=vel.device)
+        ramp = 0.5 * (1.0 + torch.cos(torch.pi * (t / self.t_damp).clamp(max=1.0)))
+        return (-self.xi0 * ramp).to(vel.dtype) * vel
+
+
+@dataclass(frozen=True)
 class InternalEnergy:
     """Internal-energy equation (report eq. 6) with artificial-viscosity heating:
     de_i/dt = 1/2 sum_j m_j (p_i/rho_i^2 + p_j/rho_j^2 + Pi_ij) v_ij . grad_i W_ij.

@@ -6,7 +6,8 @@ started at rest with the hydrostatic density. Terms: Continuity, PressureGradien
 kernel-gradient correction by default: ``scene.kernel_correction=false`` for the plain form),
 ArtificialViscosity (alpha = 0.1, fluid-fluid), DensityDiffusion (delta = 0.4, with the local
 hydrostatic correction; ``scene.dd_hydrostatic=linear`` for the linear form), Gravity; ``scene.p_min`` sets a
-Tait tension cut-off. ``resolution`` = particles across H. The long version runs to
+Tait tension cut-off; ``scene.damp_t_star`` (with ``scene.damp_rate``) adds a StartupDamping that
+lets the lattice settle over the first t* units. ``resolution`` = particles across H. The long version runs to
 t sqrt(g/H) = 100 (t_end = 31.93 s): ``scene.t_star_end=100``; default t* = 10.
 
 Diagnostics: ``p_err_probe`` = max over 7 probes on the centre line x = W/2, y = 0.1 ... 0.7 H, of
@@ -31,7 +32,8 @@ from ..eos import Tait
 from ..geometry import lattice, tank_walls, wall_layers
 from ..probes import interpolate
 from ..state import FLUID
-from ..terms import HYDROSTATIC_FORMS, ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
+from ..terms import HYDROSTATIC_FORMS, ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient, \
+    StartupDamping
 from ..walls import AdamiWalls
 from . import Scene, check_no_overlap, make_state, register
 
@@ -59,6 +61,10 @@ class HydrostaticConfig:
     dd_hydrostatic: str = "local"  # DensityDiffusion's hydrostatic correction: local | linear (see terms.py)
     p_min: Optional[float] = None  # Pa: Tait tension cut-off (p = max(p, p_min)); None: off
     frame_t_star: float = 1.0  # frame interval in t* units
+    # start-up settling (StartupDamping, off by default): dv/dt -= xi(t) v with xi(t) fading from
+    # damp_rate sqrt(g/H) to 0 over t* in [0, damp_t_star]; the tank is undamped after it
+    damp_t_star: float = 0.0
+    damp_rate: float = 1.0
 
     @staticmethod
     def validate(c) -> None:
@@ -68,6 +74,8 @@ class HydrostaticConfig:
             raise ConfigError("scene.alpha, scene.delta and scene.freeboard must be >= 0")
         if c.dd_hydrostatic not in HYDROSTATIC_FORMS:
             raise ConfigError(f"scene.dd_hydrostatic must be linear or local, got {c.dd_hydrostatic!r}")
+        if c.damp_t_star < 0 or c.damp_rate < 0:
+            raise ConfigError("scene.damp_t_star and scene.damp_rate must be >= 0")
         if c.t_star_end is not None and not c.t_star_end > 0:
             raise ConfigError(f"scene.t_star_end must be positive, got {c.t_star_end}")
 
@@ -94,6 +102,8 @@ def build(c: HydrostaticConfig, solver) -> Scene:
     if c.delta > 0:
         terms.append(DensityDiffusion(delta=c.delta, c0=c0, rho0=c.rho0, gravity=g, hydrostatic=c.dd_hydrostatic))
     terms.append(Gravity(g))
+    if c.damp_t_star > 0 and c.damp_rate > 0:
+        terms.append(StartupDamping(xi0=c.damp_rate / tscale, t_damp=c.damp_t_star * tscale))
     pad = (layers + 2) * dx
     domain = Domain((-pad, -pad), (W + pad, H + c.freeboard + pad))
     mass = float(state.m[state.ptype == FLUID].sum())
