@@ -17,7 +17,10 @@ import contextlib
 import os
 import pathlib
 import re
+import sys
 import threading
+import time
+import warnings
 
 import torch
 
@@ -36,6 +39,66 @@ def build_directory(cpu_only: bool = False) -> pathlib.Path:
     path = pathlib.Path(base) / re.sub(r"[^A-Za-z0-9_.-]", "_", tag)
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+@contextlib.contextmanager
+def build_lock(bdir: pathlib.Path, timeout_s: float | None = None):
+    """Hold an OS file lock on ``bdir`` (``fcntl.flock``, which the kernel releases when its holder
+    dies, however it dies) around a JIT build or load there.
+
+    torch.utils.cpp_extension guards a build directory with a plain ``bdir/lock`` file (up to at
+    least torch 2.13): a build that is killed (a time limit, the OOM killer, Ctrl-C) leaves the file
+    behind, and from then on every load in that directory, even of a finished build, waits on it
+    forever without a word (pytorch/pytorch#189245). Once this lock is held no torchsph process is
+    building in ``bdir``, so a leftover ``lock`` is stale: it is removed, with a warning. Waiting for
+    another process's build says so on stderr and gives up with a RuntimeError after ``timeout_s``
+    (``$TORCHSPH_BUILD_LOCK_TIMEOUT``, default 3600 s). Without fcntl (Windows) it only yields."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    if timeout_s is None:
+        timeout_s = float(os.environ.get("TORCHSPH_BUILD_LOCK_TIMEOUT", "3600"))
+    with open(bdir / "torchsph_build.lock", "a+") as f:
+        t0, told = time.monotonic(), False
+        while True:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                waited = time.monotonic() - t0
+                if waited > timeout_s:
+                    raise RuntimeError(f"Waited {waited:.0f} s for another process building the torchsph "
+                                       f"extensions in {bdir}; giving up (TORCHSPH_BUILD_LOCK_TIMEOUT).") from None
+                if not told:
+                    print(f"torchsph: another process is building in {bdir}; waiting for it", file=sys.stderr,
+                          flush=True)
+                    told = True
+                time.sleep(0.2)
+        try:
+            stale = bdir / "lock"
+            if stale.exists():
+                warnings.warn(f"Removed the stale build lock {stale}, left by a torchsph build that was killed.",
+                              RuntimeWarning, stacklevel=3)
+                stale.unlink(missing_ok=True)
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def announced_build(bdir: pathlib.Path, name: str, what: str):
+    """``build_lock`` plus a line on stderr when ``name`` has not been built in ``bdir`` yet (a CUDA
+    build takes minutes) and another with the time it took."""
+    fresh = not any(bdir.glob(f"{name}*.so")) and not any(bdir.glob(f"{name}*.pyd"))
+    t0 = time.perf_counter()
+    if fresh:
+        print(f"torchsph: building the {what} in {bdir} (first use; minutes for CUDA)", file=sys.stderr, flush=True)
+    with build_lock(bdir):
+        yield
+    if fresh:
+        print(f"torchsph: built the {what} in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
 
 
 def _arch_list() -> str:
@@ -65,11 +128,17 @@ def _fake_cell_list(pos, lo, cell_size, box, shape, periodic, morton_bits, num_h
 
 
 def _build(cpu_only: bool) -> None:
-    from torch.utils.cpp_extension import load
-
     bdir = build_directory(cpu_only)
     verbose = os.environ.get("TORCHSPH_VERBOSE_BUILD", "") not in ("", "0")
     decl = str(_CSRC / "neighbors.cpp")
+    name = "torchsph_neighbors_cpu" if cpu_only else "torchsph_neighbors"
+    with announced_build(bdir, name, f"{'CPU' if cpu_only else 'CUDA'} neighbour extension"):
+        _build_in(bdir, cpu_only, decl, verbose)
+
+
+def _build_in(bdir: pathlib.Path, cpu_only: bool, decl: str, verbose: bool) -> None:
+    from torch.utils.cpp_extension import load
+
     if cpu_only:
         # the .cu compiled as C++: copy it under a .cpp name (rewritten only when it changed)
         src = bdir / "neighbors_cpu_only.cpp"

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .cuda_ext import _CSRC, build_directory, cuda_arch_env
+from .cuda_ext import _CSRC, announced_build, build_directory, cuda_arch_env
 from .state import Rates
 from .terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient, StartupDamping
 from .walls import AdamiWalls
@@ -54,26 +54,13 @@ def load(cuda: bool | None = None):
     with _LOCK:
         if cuda in _OPS:
             return _OPS[cuda]
-        from torch.utils.cpp_extension import load as cpp_load
-
         bdir = build_directory(cpu_only=not cuda)
         verbose = os.environ.get("TORCHSPH_VERBOSE_BUILD", "") not in ("", "0")
         decl = str(_CSRC / "interactions.cpp")
+        name = "torchsph_interactions" if cuda else "torchsph_interactions_cpu"
         try:
-            if cuda:
-                with cuda_arch_env():
-                    cpp_load(name="torchsph_interactions", sources=[decl, str(_CSRC / "interactions.cu")],
-                             build_directory=str(bdir), extra_cflags=["-O3"],
-                             extra_cuda_cflags=["-O3", "-lineinfo"], with_cuda=True, is_python_module=False,
-                             verbose=verbose)
-            else:
-                src = bdir / "interactions_cpu_only.cpp"
-                text = "#define TORCHSPH_CPU_ONLY 1\n" + (_CSRC / "interactions.cu").read_text()
-                if not src.exists() or src.read_text() != text:
-                    src.write_text(text)
-                cpp_load(name="torchsph_interactions_cpu", sources=[decl, str(src)], build_directory=str(bdir),
-                         extra_cflags=["-O3", "-DTORCHSPH_CPU_ONLY=1", "-fopenmp"], with_cuda=False,
-                         is_python_module=False, verbose=verbose)
+            with announced_build(bdir, name, f"{'CUDA' if cuda else 'CPU'} interaction extension"):
+                _build(bdir, cuda, decl, verbose)
         except Exception as err:
             raise RuntimeError(f"Building the torchsph interaction extension ({'CUDA' if cuda else 'CPU'}) in {bdir} "
                                f"failed ({type(err).__name__}); rerun with TORCHSPH_VERBOSE_BUILD=1 to see the "
@@ -84,6 +71,25 @@ def load(cuda: bool | None = None):
         torch.library.register_fake(f"{ns}::adami_wall_pressure", _fake_wall)
         _OPS[cuda] = lib
         return lib
+
+
+def _build(bdir, cuda: bool, decl: str, verbose: bool) -> None:
+    from torch.utils.cpp_extension import load as cpp_load
+
+    if cuda:
+        with cuda_arch_env():
+            cpp_load(name="torchsph_interactions", sources=[decl, str(_CSRC / "interactions.cu")],
+                     build_directory=str(bdir), extra_cflags=["-O3"],
+                     extra_cuda_cflags=["-O3", "-lineinfo"], with_cuda=True, is_python_module=False,
+                     verbose=verbose)
+    else:
+        src = bdir / "interactions_cpu_only.cpp"
+        text = "#define TORCHSPH_CPU_ONLY 1\n" + (_CSRC / "interactions.cu").read_text()
+        if not src.exists() or src.read_text() != text:
+            src.write_text(text)
+        cpp_load(name="torchsph_interactions_cpu", sources=[decl, str(src)], build_directory=str(bdir),
+                 extra_cflags=["-O3", "-DTORCHSPH_CPU_ONLY=1", "-fopenmp"], with_cuda=False,
+                 is_python_module=False, verbose=verbose)
 
 
 class UnsupportedScene(ValueError):

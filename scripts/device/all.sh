@@ -2,15 +2,20 @@
 # Device calls (<= 10 min each). Usage: bash scripts/device/all.sh $OUT STEP [STEP ...]
 # BUDGET=s caps the whole call (each step's timeout is cut to what is left); bench takes what is
 # left minus BENCH_RESERVE unless BENCH_TMO is set.
-# Steps: tc_build (torch-cluster's radius op, in the background), check_fused, vdb3d, bench,
-# sw_db, sw_tg, sw_pw (GPU multiruns for scripts/speed_vs_error.py), hydro, check_e2e. Default: all, in that order.
+# Steps: build (torchsph's CUDA extensions: put it first on a fresh machine, BUILD_TMO, default 420 s;
+# the other steps then load the cached build in seconds), tc_build (torch-cluster's radius op, in the
+# background), check_fused, vdb3d, bench, sw_db, sw_tg, sw_pw (GPU multiruns for
+# scripts/speed_vs_error.py), hydro, check_e2e. Default: all, in that order.
+# On 2026-12-15 a call without the build step lost every step: the first step's 100 s ran out inside
+# the nvcc build, and torch's stale lock file then hung every later load (torchsph.cuda_ext.build_lock
+# now removes such a lock).
 # The device tool returns at most 8 files, so $OUT holds only the result files and logs.tar.gz,
 # which every step refreshes (all logs, CSVs, pictures and side files): whatever the call's time
 # limit cuts off, what ran so far comes back. A failed step prints its log's tail to stdout.
 set -u
 OUT=${1:-${OUT:-/tmp/out}}
 shift || true
-STEPS=${*:-tc_build check_fused vdb3d bench sw_db sw_tg sw_pw check_e2e}
+STEPS=${*:-build tc_build check_fused vdb3d bench sw_db sw_tg sw_pw check_e2e}
 W=/tmp/devwork
 mkdir -p "$OUT" "$W"
 export PYTHONUNBUFFERED=1
@@ -32,6 +37,14 @@ keep() { for f in "$@"; do [ -f "$W/$f" ] && cp "$W/$f" "$OUT/$f"; done; pack; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$W/gpu.txt"; cat "$W/gpu.txt"
 SITE=${SITE:-/tmp/site}
 for s in $STEPS; do case $s in
+build)
+  step build ${BUILD_TMO:-420} env TORCHSPH_VERBOSE_BUILD=${TORCHSPH_VERBOSE_BUILD:-0} python -c "
+import time
+from torchsph import cuda_ext, fused
+for what, load in (('neighbours', cuda_ext.load), ('interactions', lambda: fused.load(cuda=True))):
+    t = time.perf_counter(); load(); print(what, 'extension ready in', round(time.perf_counter() - t, 1), 's', flush=True)
+"
+  cat "$W/build.log" ;;
 tc_build)  # ~1-2 min of nvcc; runs beside the correctness steps, finished before bench times anything
   log "START tc_build (background)"
   ( python scripts/device/build_torch_cluster_radius.py --sdist .whl/torch_cluster-1.6.3.tar.gz --target "$SITE" \
