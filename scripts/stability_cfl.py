@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from torchsph.app import compose, run  # noqa: E402
+from torchsph.io import write_report  # noqa: E402
 from torchsph.runner import SimulationError  # noqa: E402
 from validate_dam_break import T_CHECK, evaluate  # noqa: E402
 
@@ -214,12 +215,11 @@ def main(argv=None):
                                        args.outdir, delta=0))
             _show(records[-1])
     text = report(records, args, dev_name, torch.__version__)
-    print(text)
     rep = Path(args.report)
     rep.parent.mkdir(parents=True, exist_ok=True)
     plot(records, rep.with_suffix(".png"))
-    rep.with_suffix(".md").write_text(text + f"\n![P1 and hydrostatic error against time]({rep.with_suffix('.png').name})\n")
-    rep.with_suffix(".json").write_text(json.dumps([_public(r) for r in records], indent=1))
+    write_report(rep, text + f"\n![P1 and hydrostatic error against time]({rep.with_suffix('.png').name})\n",
+                 [_public(r) for r in records])
 
 
 if __name__ == "__main__":

@@ -41,6 +41,17 @@ def read(outdir: Path):
     return d
 
 
+def made_with(outdir: Path, res: int, extra) -> bool:
+    """Whether the run in ``outdir`` (its config.yaml) has scene.resolution = res and every
+    ``key=value`` of ``extra``: --reuse must not report a run under settings it was not made with."""
+    import yaml
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(outdir / "config.yaml")
+    want = {"scene.resolution": res, **{k: yaml.safe_load(v) for k, v in (ov.split("=", 1) for ov in extra)}}
+    return all(OmegaConf.select(cfg, k) == v for k, v in want.items())
+
+
 def summary(d, t_from):
     t = d["t_star"]
     win = t >= t_from
@@ -79,11 +90,13 @@ def main(argv=None):
         out = Path(args.outdir) / f"R{res}"
         wall = None
         try:
-            d = read(out) if args.reuse else None
+            d = read(out) if args.reuse and made_with(out, res, args.extra) else None
             if d is not None and d["t_star"][-1] < args.t_star_end - 1e-6:
                 d = None
         except (OSError, ValueError):
             d = None
+        if args.reuse and d is None:
+            print(f"{out}: no finished run with these settings to reuse; running it", file=sys.stderr, flush=True)
         if d is None:
             ov = ["scene=hydrostatic", f"scene.resolution={res}", f"scene.t_star_end={args.t_star_end}",
                   f"device={args.device}", f"dtype={args.dtype}", "output.trajectory=false", "output.plots=false"]

@@ -75,3 +75,20 @@ def test_taylor_green_error_catches_a_late_blow_up(tg_sweep, tmp_path):
     (good,), (worse,) = collect([run]), collect([bad])
     assert good["error"] < 1.0
     assert worse["error"] == pytest.approx(2.0)
+
+
+def test_validate_hydrostatic_reuses_only_a_run_made_with_the_same_settings(tmp_path):
+    """--reuse reads a finished run only when its config.yaml has the resolution and every --extra
+    override; a run made with other settings is run again, not reported under the new ones."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from validate_hydrostatic import main
+
+    out, rep = tmp_path / "runs", tmp_path / "report"
+    base = ["--resolutions", "6", "--t-star-end", "1", "--from-t-star", "0", "--outdir", str(out), "--report", str(rep)]
+    main(base)
+    first = (out / "R6" / "diagnostics.csv").stat().st_mtime_ns
+    main(base + ["--reuse"])  # same settings: read, not rerun
+    assert (out / "R6" / "diagnostics.csv").stat().st_mtime_ns == first
+    main(base + ["--reuse", "--extra", "scene.damp_t_star=0.5"])  # other settings: rerun
+    assert (out / "R6" / "diagnostics.csv").stat().st_mtime_ns != first
+    assert "scene.damp_t_star=0.5" in rep.with_suffix(".md").read_text()

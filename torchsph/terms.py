@@ -261,7 +261,8 @@ class StartupDamping:
     equilibrium: in the first seconds they rearrange, and the pressure rings while they do. The
     damping lets them settle without ringing and fades out smoothly (no jolt at t_damp); from
     t_damp on the scene is undamped. The classical settling of a tank at rest (dynamic
-    relaxation); only the hydrostatic tank uses it, and only on request."""
+    relaxation); only the hydrostatic tank uses it, and only on request. It removes the ringing,
+    not a slow drift of the density field (the hydrostatic tank at 40 across: docs/verification.md)."""
 
     xi0: float
     t_damp: float
