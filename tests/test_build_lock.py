@@ -31,20 +31,22 @@ def _holder(bdir):
 def test_stale_torch_lock_is_removed_and_the_cached_extensions_load():
     """A ``lock`` file left in the build directory (what a killed torch JIT build leaves, and what
     makes torch.utils.cpp_extension.load wait forever) is removed, and both CPU extensions load."""
-    bdir = build_directory(cpu_only=True)
+    bdirs = [build_directory(cpu_only=True, name=n) for n in ("torchsph_neighbors_cpu", "torchsph_interactions_cpu")]
     code = ("import warnings, sys\nwarnings.simplefilter('always')\n"
             "from torchsph import cuda_ext, fused\n"
             "with warnings.catch_warnings(record=True) as w:\n"
             "    cuda_ext.load(cpu_only=True); fused.load(cuda=False)\n"
             "print('stale' if any('stale build lock' in str(x.message) for x in w) else 'none')\n")
-    (bdir / "lock").touch()
+    for bdir in bdirs:
+        (bdir / "lock").touch()
     try:
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     finally:
-        (bdir / "lock").unlink(missing_ok=True)
+        for bdir in bdirs:
+            (bdir / "lock").unlink(missing_ok=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split()[-1] == "stale"
-    assert not (bdir / "lock").exists()
+    assert not any((bdir / "lock").exists() for bdir in bdirs)
 
 
 @pytest.mark.skipif(os.name != "posix", reason="fcntl locks")

@@ -32,11 +32,14 @@ _OPS: dict[bool, object] = {}
 _FAKE_DONE: set[str] = set()
 
 
-def build_directory(cpu_only: bool = False) -> pathlib.Path:
-    """Where the extension is built and cached (``$TORCHSPH_BUILD_DIR`` or ``~/.cache/torchsph``)."""
+def build_directory(cpu_only: bool = False, name: str = "torchsph_neighbors") -> pathlib.Path:
+    """Where extension ``name`` is built and cached: ``$TORCHSPH_BUILD_DIR`` (or ``~/.cache/torchsph``)
+    / torch version and CUDA-or-CPU / ``name``. One directory per extension: torch keeps one
+    ``build.ninja`` and one ``lock`` per directory, so extensions in separate directories build in
+    parallel (two processes) and never wait on each other."""
     base = os.environ.get("TORCHSPH_BUILD_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "torchsph")
     tag = f"torch{torch.__version__}-" + ("cpu" if cpu_only else f"cu{torch.version.cuda}")
-    path = pathlib.Path(base) / re.sub(r"[^A-Za-z0-9_.-]", "_", tag)
+    path = pathlib.Path(base) / re.sub(r"[^A-Za-z0-9_.-]", "_", tag) / re.sub(r"[^A-Za-z0-9_.-]", "_", name)
     path.mkdir(parents=True, exist_ok=True)
     return path
 
@@ -127,11 +130,15 @@ def _fake_cell_list(pos, lo, cell_size, box, shape, periodic, morton_bits, num_h
             pos.new_empty((n,), dtype=torch.int64), pos.new_empty((), dtype=torch.bool))
 
 
+def _name(cpu_only: bool) -> str:
+    return "torchsph_neighbors_cpu" if cpu_only else "torchsph_neighbors"
+
+
 def _build(cpu_only: bool) -> None:
-    bdir = build_directory(cpu_only)
+    name = _name(cpu_only)
+    bdir = build_directory(cpu_only, name)
     verbose = os.environ.get("TORCHSPH_VERBOSE_BUILD", "") not in ("", "0")
     decl = str(_CSRC / "neighbors.cpp")
-    name = "torchsph_neighbors_cpu" if cpu_only else "torchsph_neighbors"
     with announced_build(bdir, name, f"{'CPU' if cpu_only else 'CUDA'} neighbour extension"):
         _build_in(bdir, cpu_only, decl, verbose)
 
@@ -171,8 +178,9 @@ def load(cpu_only: bool = False):
         try:
             _build(cpu_only)
         except Exception as err:  # compiler or loader failure: one clear sentence, cause chained
+            where = build_directory(cpu_only, _name(cpu_only))
             raise RuntimeError(f"Building the torchsph neighbour extension ({'CPU-only' if cpu_only else 'CUDA'}) "
-                               f"in {build_directory(cpu_only)} failed ({type(err).__name__}); rerun with "
+                               f"in {where} failed ({type(err).__name__}); rerun with "
                                "TORCHSPH_VERBOSE_BUILD=1 to see the compiler output.") from err
         op = getattr(getattr(torch.ops, ns), "cell_list")
         if ns not in _FAKE_DONE:

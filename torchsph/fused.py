@@ -54,10 +54,10 @@ def load(cuda: bool | None = None):
     with _LOCK:
         if cuda in _OPS:
             return _OPS[cuda]
-        bdir = build_directory(cpu_only=not cuda)
+        name = "torchsph_interactions" if cuda else "torchsph_interactions_cpu"
+        bdir = build_directory(cpu_only=not cuda, name=name)
         verbose = os.environ.get("TORCHSPH_VERBOSE_BUILD", "") not in ("", "0")
         decl = str(_CSRC / "interactions.cpp")
-        name = "torchsph_interactions" if cuda else "torchsph_interactions_cpu"
         try:
             with announced_build(bdir, name, f"{'CUDA' if cuda else 'CPU'} interaction extension"):
                 _build(bdir, cuda, decl, verbose)

@@ -2,7 +2,8 @@
 # Device calls (<= 10 min each). Usage: bash scripts/device/all.sh $OUT STEP [STEP ...]
 # BUDGET=s caps the whole call (each step's timeout is cut to what is left); bench takes what is
 # left minus BENCH_RESERVE unless BENCH_TMO is set.
-# Steps: build (torchsph's CUDA extensions: put it first on a fresh machine, BUILD_TMO, default 420 s;
+# Steps: build (torchsph's CUDA extensions, the two in parallel: put it first on a fresh machine, BUILD_TMO,
+# default 420 s;
 # the other steps then load the cached build in seconds), tc_build (torch-cluster's radius op, in the
 # background), check_fused, vdb3d, bench, sw_db, sw_tg, sw_pw (GPU multiruns for
 # scripts/speed_vs_error.py), hydro, check_e2e. Default: all, in that order.
@@ -37,12 +38,18 @@ keep() { for f in "$@"; do [ -f "$W/$f" ] && cp "$W/$f" "$OUT/$f"; done; pack; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$W/gpu.txt"; cat "$W/gpu.txt"
 SITE=${SITE:-/tmp/site}
 for s in $STEPS; do case $s in
-build)
+build)  # the two extensions in parallel (separate build directories, so separate torch locks)
   step build ${BUILD_TMO:-420} env TORCHSPH_VERBOSE_BUILD=${TORCHSPH_VERBOSE_BUILD:-0} python -c "
-import time
-from torchsph import cuda_ext, fused
-for what, load in (('neighbours', cuda_ext.load), ('interactions', lambda: fused.load(cuda=True))):
-    t = time.perf_counter(); load(); print(what, 'extension ready in', round(time.perf_counter() - t, 1), 's', flush=True)
+import time, sys
+from concurrent.futures import ProcessPoolExecutor
+def one(what):
+    from torchsph import cuda_ext, fused
+    t = time.perf_counter()
+    cuda_ext.load() if what == 'neighbours' else fused.load(cuda=True)
+    return what + ' extension ready in ' + str(round(time.perf_counter() - t, 1)) + ' s'
+if __name__ == '__main__':
+    with ProcessPoolExecutor(2) as ex:
+        for line in ex.map(one, ['neighbours', 'interactions']): print(line, flush=True)
 "
   cat "$W/build.log" ;;
 tc_build)  # ~1-2 min of nvcc; runs beside the correctness steps, finished before bench times anything
@@ -67,10 +74,10 @@ bench)
 sw_db|sw_tg|sw_pw)  # speed_vs_error rows on the GPU (Hydra multiruns, default solver settings: compiled + graphs)
   C="device=cuda output.trajectory=false output.plots=false output.progress=false"
   case $s in
-  sw_db) step sw_db ${SW_TMO:-200} python -m torchsph -m scene=dam_break scene.H_over_dx=20,40,80 $C hydra.sweep.dir=$W/sw/db ;;
-  sw_tg) step sw_tg ${SW_TMO:-200} python -m torchsph -m scene=taylor_green scene.resolution=50,100 scene.t_end=0.4 \
-      solver.kernel=cubic_spline,wendland_c2 $C hydra.sweep.dir=$W/sw/tg ;;
-  sw_pw) step sw_pw ${SW_TMO:-200} python -m torchsph -m scene=pressure_wave scene.dx=0.001,0.0005,0.00025 $C \
+  sw_db) step sw_db ${SW_TMO:-200} python -m torchsph -m scene=dam_break scene.H_over_dx=${SW_DB_RES:-40,80,160} $C hydra.sweep.dir=$W/sw/db ;;
+  sw_tg) step sw_tg ${SW_TMO:-200} python -m torchsph -m scene=taylor_green scene.resolution=${SW_TG_RES:-50,100,200} scene.t_end=0.4 \
+      solver.kernel=${SW_TG_KERNEL:-cubic_spline} $C hydra.sweep.dir=$W/sw/tg ;;
+  sw_pw) step sw_pw ${SW_TMO:-200} python -m torchsph -m scene=pressure_wave scene.dx=${SW_PW_DX:-0.001,0.0005,0.00025} $C \
       hydra.sweep.dir=$W/sw/pw ;;
   esac ;;
 hydro)  # the long hydrostatic tank at a resolution the CPU cannot afford (t* = 100)
