@@ -125,3 +125,64 @@ def test_whole_step_compile_of_graph_bodies_matches_eager(monkeypatch):
     assert torch.equal(sa.pid, sb.pid) and torch.equal(sa.ptype, sb.ptype)
     for f in ("pos", "vel", "rho", "p"):
         torch.testing.assert_close(getattr(sa, f), getattr(sb, f), rtol=1e-10, atol=1e-9)
+
+
+@pytest.mark.parametrize("over", [["scene=taylor_green", "scene.resolution=12", "solver.neighbors=cpp"],
+                                  ["scene=taylor_green", "scene.resolution=12", "solver.neighbors=torch"],
+                                  ["scene=poiseuille", "scene.resolution=8", "solver.neighbors=torch"],
+                                  ["scene=dam_break", "scene.H_over_dx=8", "solver.neighbors=torch"]])
+def test_graph_bodies_make_no_tensor_from_host_data(monkeypatch, over):
+    """Inside a CUDA-graph capture a tensor made from host data (torch.tensor of Python numbers) is
+    a pageable host-to-device copy, which the capture refuses: on an H100 the periodic Taylor-Green
+    vortex failed so (2026-12-15, the minimum-image displacement of the skin check). Here the graph
+    bodies run on the CPU as the capture runs them (two warm-up calls, buffers restored, then the
+    replays), and no replay may make such a tensor (``aten.lift_fresh``). The right-hand side and
+    the stage update are left out of the watch: on a GPU they always run compiled (CUDA graphs need
+    compile), where inductor makes such constants without a copy; all the rest runs eagerly there."""
+    from torch.utils._python_dispatch import TorchDispatchMode, _disable_current_modes
+
+    from torchsph import runner as R
+
+    made = []
+
+    class Watch(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func is torch.ops.aten.lift_fresh.default:
+                made.append(args[0].tolist())
+            return func(*args, **(kwargs or {}))
+
+    def capture(self, body, warmup=2):
+        bufs = (self.F, self.ptype, self.pid, self.idx, self.count, self.overflow, self.order, self.ref, self.Cf,
+                self.Ci)
+        saved = [b.clone() for b in bufs]
+        for _ in range(warmup):
+            body()
+        for b, v in zip(bufs, saved):
+            b.copy_(v)
+
+        class Replay:
+            @staticmethod
+            def replay():
+                with Watch():
+                    body()
+        return Replay()
+
+    monkeypatch.setattr(R._Graphs, "_capture", capture)
+    monkeypatch.setattr(R.torch.cuda, "graph_pool_handle", lambda: None)
+    cfg = compose(over)
+    scfg = OmegaConf.to_object(cfg.solver)
+    scfg.compile = False
+    sol = Solver(build_scene(cfg), scfg, "cpu", torch.float64)
+    sol.use_graphs = sol.graph_rebuild = True
+
+    def unwatched(fn):
+        def call(*a):
+            with _disable_current_modes():
+                return fn(*a)
+        return call
+
+    sol.rhs_fn, sol._advance = unwatched(sol.rhs_fn), unwatched(sol._advance)
+    r = Runner(sol, sync_every=3, max_steps=4).start()
+    r.advance_to(1e9)
+    assert r.step_count == 4
+    assert not made, f"tensors made from host data inside the graph bodies: {made[:5]}"

@@ -116,8 +116,8 @@ def validate(cfg) -> None:
         raise ConfigError(f"unknown kernel {s.kernel!r}; choose one of {sorted(KERNELS)}")
     if s.integrator not in INTEGRATORS:
         raise ConfigError(f"unknown integrator {s.integrator!r}; choose one of {sorted(INTEGRATORS)}")
-    if s.neighbors not in ("auto", "torch", "cuda", "torch_cluster"):
-        raise ConfigError(f"unknown neighbour backend {s.neighbors!r}; choose auto, torch, cuda or torch_cluster")
+    if s.neighbors not in ("auto", "torch", "cpp", "cuda", "torch_cluster"):
+        raise ConfigError(f"unknown neighbour backend {s.neighbors!r}; choose auto, torch, cpp, cuda or torch_cluster")
     if s.cell_hash not in ("linear", "morton"):
         raise ConfigError(f"unknown cell hash {s.cell_hash!r}; choose linear or morton")
     for key in ("h_over_dx", "cfl", "force_cfl", "viscous_cfl", "neighbor_safety"):
@@ -139,6 +139,8 @@ def validate(cfg) -> None:
         raise ConfigError(f"device={cfg.device} asked for, but no CUDA GPU is available here (use device=cpu)")
     if s.neighbors == "cuda" and not str(cfg.device).startswith("cuda"):
         raise ConfigError("solver.neighbors=cuda needs device=cuda")
+    if s.neighbors == "cpp" and str(cfg.device) != "cpu":
+        raise ConfigError("solver.neighbors=cpp (the CUDA kernels compiled for the CPU) needs device=cpu")
     if not cfg.scene.t_end > 0:
         raise ConfigError(f"scene.t_end must be positive, got {cfg.scene.t_end}")
     if cfg.output.frame_dt is not None and not cfg.output.frame_dt > 0:

@@ -39,22 +39,20 @@ class Domain:
     def length(self) -> tuple[float, ...]:
         return tuple(h - l for l, h in zip(self.lo, self.hi))
 
-    def _box(self, like: torch.Tensor):
-        L = torch.tensor(self.length, dtype=like.dtype, device=like.device)
-        per = torch.tensor(self.periodic, device=like.device)
-        return L, per
-
+    # Per-axis arithmetic with Python floats, no tensor made from host data: inside a CUDA-graph
+    # capture such a tensor is a pageable host-to-device copy, which the capture forbids.
     def displacement(self, dr: torch.Tensor) -> torch.Tensor:
         """Minimum-image displacement x_i - x_j on periodic axes; unchanged otherwise. dr: (..., dim)."""
         if not self.any_periodic:
             return dr
-        L, per = self._box(dr)
-        return torch.where(per, dr - L * torch.round(dr / L), dr)
+        cols = [dr[..., a] - L * torch.round(dr[..., a] / L) if per else dr[..., a]
+                for a, (L, per) in enumerate(zip(self.length, self.periodic))]
+        return torch.stack(cols, -1)
 
     def wrap(self, pos: torch.Tensor) -> torch.Tensor:
         """Positions wrapped into [lo, hi) on periodic axes. pos: (N, dim)."""
         if not self.any_periodic:
             return pos
-        L, per = self._box(pos)
-        lo = torch.tensor(self.lo, dtype=pos.dtype, device=pos.device)
-        return torch.where(per, lo + torch.remainder(pos - lo, L), pos)
+        cols = [lo + torch.remainder(pos[:, a] - lo, L) if per else pos[:, a]
+                for a, (lo, L, per) in enumerate(zip(self.lo, self.length, self.periodic))]
+        return torch.stack(cols, 1)

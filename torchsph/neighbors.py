@@ -77,13 +77,14 @@ class CellGrid:
 
     def cell_coords(self, pos: torch.Tensor) -> torch.Tensor:
         """Integer cell coordinates (N, dim), clamped into the grid (wrapped on periodic axes)."""
-        lo = torch.tensor(self.lo, dtype=pos.dtype, device=pos.device)
-        size = torch.tensor(self.cell_size, dtype=pos.dtype, device=pos.device)
-        n = torch.tensor(self.shape, device=pos.device)
-        c = torch.floor((pos - lo) / size).to(torch.int64)
-        per = torch.tensor(self.periodic, device=pos.device)
-        c = torch.where(per, torch.remainder(c, n), c)
-        return torch.minimum(torch.clamp(c, min=0), n - 1)
+        # per axis with Python scalars: no tensor from host data (a CUDA-graph capture forbids it)
+        cols = []
+        for a in range(self.dim):
+            c = torch.floor((pos[:, a] - self.lo[a]) / self.cell_size[a]).to(torch.int64)
+            if self.periodic[a]:
+                c = torch.remainder(c, self.shape[a])
+            cols.append(c.clamp(min=0, max=self.shape[a] - 1))
+        return torch.stack(cols, 1)
 
     def cell_hash(self, c: torch.Tensor) -> torch.Tensor:
         """Hash (N,) of integer cell coordinates (N, dim): linear (x fastest) or Z-order (Morton)."""
@@ -139,15 +140,20 @@ def cell_ranges(hash_sorted: torch.Tensor, num_hashes: int):
 
 def _gather_candidates(cells, start, end, grid: CellGrid, offset, S: int):
     """Candidate indices (N, S) from the neighbour cell at ``offset`` and their validity mask."""
-    n = torch.tensor(grid.shape, device=cells.device)
-    per = torch.tensor(grid.periodic, device=cells.device)
-    nc = cells + torch.tensor(offset, device=cells.device)
-    inside = ((nc >= 0) & (nc < n)) | per
-    nc = torch.where(per, torch.remainder(nc, n), nc.clamp(min=0))
-    nc = torch.minimum(nc, n - 1)
+    cols, inside = [], None
+    for a in range(grid.dim):  # per axis with Python scalars (no host-to-device copy)
+        n, per = grid.shape[a], grid.periodic[a]
+        c = cells[:, a] + offset[a]
+        if per:
+            cols.append(torch.remainder(c, n))
+        else:
+            ok = (c >= 0) & (c < n)
+            inside = ok if inside is None else inside & ok
+            cols.append(c.clamp(min=0, max=n - 1))
+    nc = torch.stack(cols, 1)
     hsh = grid.cell_hash(nc)
     s = start[hsh]
-    e = torch.where(inside.all(1), end[hsh], s)
+    e = end[hsh] if inside is None else torch.where(inside, end[hsh], s)
     j = s[:, None] + torch.arange(S, device=cells.device)
     return j, j < e[:, None]
 
