@@ -9,7 +9,8 @@
 # scripts/speed_vs_error.py), hydro, check_e2e. Default: all, in that order.
 # On 2026-12-15 a call without the build step lost every step: the first step's 100 s ran out inside
 # the nvcc build, and torch's stale lock file then hung every later load (torchsph.cuda_ext.build_lock
-# now removes such a lock).
+# now removes such a lock). The parallel build took 68 s on a fresh H100 machine (2026-12-15 18:27 UTC:
+# neighbours 52 s, interactions 61 s).
 # The device tool returns at most 8 files, so $OUT holds only the result files and logs.tar.gz,
 # which every step refreshes (all logs, CSVs, pictures and side files): whatever the call's time
 # limit cuts off, what ran so far comes back. A failed step prints its log's tail to stdout.
