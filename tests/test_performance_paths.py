@@ -130,7 +130,9 @@ def test_whole_step_compile_of_graph_bodies_matches_eager(monkeypatch):
 @pytest.mark.parametrize("over", [["scene=taylor_green", "scene.resolution=12", "solver.neighbors=cpp"],
                                   ["scene=taylor_green", "scene.resolution=12", "solver.neighbors=torch"],
                                   ["scene=poiseuille", "scene.resolution=8", "solver.neighbors=torch"],
-                                  ["scene=dam_break", "scene.H_over_dx=8", "solver.neighbors=torch"]])
+                                  ["scene=dam_break", "scene.H_over_dx=8", "solver.neighbors=torch"],
+                                  ["scene=pressure_wave", "scene.dx=0.004"],
+                                  ["scene=dam_break_3d", "scene.resolution=4"]])
 def test_graph_bodies_make_no_tensor_from_host_data(monkeypatch, over):
     """Inside a CUDA-graph capture a tensor made from host data (torch.tensor of Python numbers) is
     a pageable host-to-device copy, which the capture refuses: on an H100 the periodic Taylor-Green
