@@ -377,7 +377,7 @@ def main():
     RESULTS["build_s"] = time.perf_counter() - t0
     RESULTS["torch"] = torch.__version__
     log("device:", RESULTS["device"], "torch", torch.__version__, "cuda", torch.version.cuda)
-    log(f"build+load: {RESULTS['build_s']:.1f} s in {cuda_ext.build_directory(args.cpu_dry_run, cuda_ext._name(args.cpu_dry_run))}")
+    log(f"build+load: {RESULTS['build_s']:.1f} s in {cuda_ext.build_directory(args.cpu_dry_run)}")
     out_json = os.path.join(args.out, "neighbors_gpu.json")
     nfail = 0
     try:

@@ -32,13 +32,15 @@ _OPS: dict[bool, object] = {}
 _FAKE_DONE: set[str] = set()
 
 
-def build_directory(cpu_only: bool = False, name: str = "torchsph_neighbors") -> pathlib.Path:
-    """Where extension ``name`` is built and cached: ``$TORCHSPH_BUILD_DIR`` (or ``~/.cache/torchsph``)
-    / torch version and CUDA-or-CPU / ``name``. One directory per extension: torch keeps one
+def build_directory(cpu_only: bool = False, name: str | None = None) -> pathlib.Path:
+    """Where extension ``name`` (default: this module's neighbour extension for ``cpu_only``) is built
+    and cached: ``$TORCHSPH_BUILD_DIR`` (or ``~/.cache/torchsph``) / torch version and CUDA-or-CPU /
+    ``name``. One directory per extension: torch keeps one
     ``build.ninja`` and one ``lock`` per directory, so extensions in separate directories build in
     parallel (two processes) and never wait on each other."""
     base = os.environ.get("TORCHSPH_BUILD_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "torchsph")
     tag = f"torch{torch.__version__}-" + ("cpu" if cpu_only else f"cu{torch.version.cuda}")
+    name = _name(cpu_only) if name is None else name
     path = pathlib.Path(base) / re.sub(r"[^A-Za-z0-9_.-]", "_", tag) / re.sub(r"[^A-Za-z0-9_.-]", "_", name)
     path.mkdir(parents=True, exist_ok=True)
     return path
@@ -136,7 +138,7 @@ def _name(cpu_only: bool) -> str:
 
 def _build(cpu_only: bool) -> None:
     name = _name(cpu_only)
-    bdir = build_directory(cpu_only, name)
+    bdir = build_directory(cpu_only)
     verbose = os.environ.get("TORCHSPH_VERBOSE_BUILD", "") not in ("", "0")
     decl = str(_CSRC / "neighbors.cpp")
     with announced_build(bdir, name, f"{'CPU' if cpu_only else 'CUDA'} neighbour extension"):
@@ -178,9 +180,8 @@ def load(cpu_only: bool = False):
         try:
             _build(cpu_only)
         except Exception as err:  # compiler or loader failure: one clear sentence, cause chained
-            where = build_directory(cpu_only, _name(cpu_only))
             raise RuntimeError(f"Building the torchsph neighbour extension ({'CPU-only' if cpu_only else 'CUDA'}) "
-                               f"in {where} failed ({type(err).__name__}); rerun with "
+                               f"in {build_directory(cpu_only)} failed ({type(err).__name__}); rerun with "
                                "TORCHSPH_VERBOSE_BUILD=1 to see the compiler output.") from err
         op = getattr(getattr(torch.ops, ns), "cell_list")
         if ns not in _FAKE_DONE:

@@ -41,7 +41,7 @@ SITE=${SITE:-/tmp/site}
 for s in $STEPS; do case $s in
 build)  # the two extensions in parallel (separate build directories, so separate torch locks)
   step build ${BUILD_TMO:-420} env TORCHSPH_VERBOSE_BUILD=${TORCHSPH_VERBOSE_BUILD:-0} python -c "
-import time, sys
+import time
 from concurrent.futures import ProcessPoolExecutor
 def one(what):
     from torchsph import cuda_ext, fused
