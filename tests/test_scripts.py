@@ -92,3 +92,32 @@ def test_validate_hydrostatic_reuses_only_a_run_made_with_the_same_settings(tmp_
     main(base + ["--reuse", "--extra", "scene.damp_t_star=0.5"])  # other settings: rerun
     assert (out / "R6" / "diagnostics.csv").stat().st_mtime_ns != first
     assert "scene.damp_t_star=0.5" in rep.with_suffix(".md").read_text()
+
+
+def test_speed_vs_error_archive_regenerates_the_same_table(tg_sweep, tmp_path):
+    """--archive copies the runs' small files; the table made later from those copies alone (the
+    run folders gone) has the same rows, and the JSON beside the markdown holds them."""
+    import json
+    import shutil
+
+    work = tmp_path / "work"
+    shutil.copytree(tg_sweep, work / "tg")
+    arch = tmp_path / "arch"
+    md1, md2 = tmp_path / "a.md", tmp_path / "b.md"
+    run = [sys.executable, str(ROOT / "scripts" / "speed_vs_error.py")]
+    # the sweep named twice (its folder and a run inside it): each run counted once
+    p = subprocess.run(run + [str(work / "tg"), str(work / "tg" / "0"), "--md", str(md1), "--png", str(tmp_path / "a.png"),
+                              "--archive", str(arch)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows1 = json.loads(md1.with_suffix(".json").read_text())
+    assert sorted(r["resolution"] for r in rows1) == [12, 16]
+    assert all(str(arch) in r["dir"] for r in rows1)
+    shutil.rmtree(work)
+    p = subprocess.run(run + [str(arch / "tg"), "--md", str(md2), "--png", str(tmp_path / "b.png")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows2 = json.loads(md2.with_suffix(".json").read_text())
+    key = ("resolution", "particles", "steps", "wall_s", "error")
+    assert [[r[k] for k in key] for r in rows1] == [[r[k] for k in key] for r in rows2]
+    assert (arch / "tg" / "0" / ".hydra" / "overrides.yaml").exists()
+    assert "--archive" in md1.read_text()
