@@ -230,11 +230,17 @@ LEVELS = {"dam_break": (0.1, 0.05, 0.02), "taylor_green": (0.1, 0.03, 0.01), "pr
           "poiseuille": (0.02, 0.01)}
 
 
+def short_number(v, _pos=None) -> str:
+    """1e-03 -> 0.001, 5e+06 -> 5e6: short tick labels."""
+    return f"{v:g}" if 1e-3 <= abs(v) < 1e4 else f"{v:.0e}".replace("e+0", "e").replace("e-0", "e-").replace("e+", "e")
+
+
 def plot(runs, path: Path):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     scenes = sorted({r["scene"] for r in runs})
     fig, axes = plt.subplots(len(scenes), 2, figsize=(11, 3.4 * len(scenes)), squeeze=False)
@@ -255,6 +261,12 @@ def plot(runs, path: Path):
         row[0].set_xlabel("wall time (s)")
         row[1].set_xlabel("particle-steps")
         for ax in row:
+            for axis, lim in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
+                # labels at 10^k (wide ranges) or 1, 2, 5 x 10^k (narrow ones): none crowded, none missing
+                wide = math.log10(lim[1] / lim[0]) > 2.5
+                axis.set_major_locator(matplotlib.ticker.LogLocator(base=10, subs=(1.0,) if wide else (1.0, 2.0, 5.0)))
+                axis.set_major_formatter(matplotlib.ticker.FuncFormatter(short_number))
+                axis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             ax.set_ylabel(f"{scene} error")
             ax.grid(True, which="both", alpha=0.3)
         row[1].legend(fontsize=7)

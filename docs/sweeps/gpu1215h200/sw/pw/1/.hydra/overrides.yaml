@@ -1,0 +1,6 @@
+- scene=pressure_wave
+- scene.dx=0.0005
+- device=cuda
+- output.trajectory=False
+- output.plots=False
+- output.progress=False

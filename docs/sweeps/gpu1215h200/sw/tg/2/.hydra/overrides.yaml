@@ -1,0 +1,8 @@
+- scene=taylor_green
+- scene.resolution=200
+- scene.t_end=0.4
+- solver.kernel=cubic_spline
+- device=cuda
+- output.trajectory=False
+- output.plots=False
+- output.progress=False

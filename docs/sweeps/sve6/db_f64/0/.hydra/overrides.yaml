@@ -1,0 +1,6 @@
+- scene=dam_break
+- scene.H_over_dx=20
+- dtype=float64
+- output.trajectory=False
+- output.plots=False
+- output.progress=False

@@ -1,0 +1,5 @@
+- scene=dam_break
+- scene.H_over_dx=40
+- output.trajectory=False
+- output.plots=False
+- output.progress=False

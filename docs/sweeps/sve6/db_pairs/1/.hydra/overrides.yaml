@@ -1,0 +1,6 @@
+- scene=dam_break
+- scene.H_over_dx=20
+- solver.interactions=pairs
+- output.trajectory=False
+- output.plots=False
+- output.progress=False

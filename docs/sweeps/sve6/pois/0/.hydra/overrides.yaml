@@ -1,0 +1,5 @@
+- scene=poiseuille
+- scene.resolution=10
+- output.trajectory=False
+- output.plots=False
+- output.progress=False

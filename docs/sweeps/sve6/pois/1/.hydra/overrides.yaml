@@ -1,0 +1,5 @@
+- scene=poiseuille
+- scene.resolution=20
+- output.trajectory=False
+- output.plots=False
+- output.progress=False

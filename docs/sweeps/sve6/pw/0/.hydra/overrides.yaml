@@ -1,0 +1,5 @@
+- scene=pressure_wave
+- scene.dx=0.001
+- output.trajectory=False
+- output.plots=False
+- output.progress=False

@@ -1,0 +1,7 @@
+- scene=taylor_green
+- scene.resolution=24
+- scene.t_end=0.4
+- solver.kernel=wendland_c2
+- output.trajectory=False
+- output.plots=False
+- output.progress=False

@@ -1,0 +1,7 @@
+- scene=taylor_green
+- scene.resolution=32
+- scene.t_end=0.4
+- solver.kernel=cubic_spline
+- output.trajectory=False
+- output.plots=False
+- output.progress=False

@@ -1,0 +1,8 @@
+- scene=taylor_green
+- scene.resolution=16
+- scene.t_end=0.4
+- solver.kernel=cubic_spline
+- solver.integrator=euler
+- output.trajectory=False
+- output.plots=False
+- output.progress=False
