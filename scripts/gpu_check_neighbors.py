@@ -244,8 +244,12 @@ def run_timings(quick):
             for write in ("auto", "direct", "staged"):
                 os.environ["TORCHSPH_NBR_WRITE"] = write if write != "auto" else ""
                 got = cs.update(pos, caps)
-                ok, exact, _ = compare(ref, got, pos, dom, cutoff)
+                ok, exact, msg = compare(ref, got, pos, dom, cutoff)
                 row[f"cuda_{write}_ok"] = ok
+                if not ok:  # a timing case whose list differs is a failed check, not a footnote
+                    row[f"cuda_{write}_msg"] = msg
+                    RESULTS["timing_mismatches"] = RESULTS.get("timing_mismatches", 0) + 1
+                    log("CHECK FAIL (timing case)", dim, Nr, hsh, write, msg)
                 row[f"cuda_{write}_ms"], _ = bench(lambda: cs.update(pos, caps))
             os.environ["TORCHSPH_NBR_WRITE"] = ""
             del ref, got
@@ -399,7 +403,7 @@ def main():
         if RESULTS.get("sass"):
             log("sass:", json.dumps(RESULTS["sass"]))
         log(f"errors: {len(RESULTS['errors'])}; json: {out_json}")
-    sys.exit(1 if nfail or RESULTS["errors"] else 0)
+    sys.exit(1 if nfail or RESULTS["errors"] or RESULTS.get("timing_mismatches") else 0)
 
 
 if __name__ == "__main__":

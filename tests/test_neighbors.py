@@ -84,3 +84,27 @@ def test_bad_input():
         NeighborSearch(Domain((0.0, 0.0), (1.0, 1.0)), 0.1, backend="octree")
     with pytest.raises(ValueError, match="no particles"):
         NeighborSearch(Domain((0.0, 0.0), (1.0, 1.0)), 0.1).allocate(torch.zeros(0, 2))
+
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cell_coords_round_like_a_true_division_at_cell_faces(device, dtype):
+    """Particles on a cell face and one ulp either side get floor((x - lo) / size) correctly
+    rounded, on every device: that is what the cuda and cpp kernels compute, so the backends sort
+    such particles into the same cell. (On CUDA, dividing by a Python number multiplies by its
+    reciprocal instead, which moves about one face point in five to the other cell.)"""
+    import numpy as np
+
+    grid = CellGrid.for_domain(Domain((0.0, 0.0), (1.0, 1.0)), 1.0 / 384)
+    npdt = np.float32 if dtype == torch.float32 else np.float64
+    size = npdt(grid.cell_size[0])
+    faces = (np.arange(1, grid.shape[0]) * float(size)).astype(npdt)
+    x = np.concatenate([np.nextafter(faces, npdt(0)), faces, np.nextafter(faces, npdt(2))]).astype(npdt)
+    expect = np.floor((x - npdt(grid.lo[0])) / size).astype(np.int64)
+    pos = torch.tensor(np.stack([x, x[::-1]], 1), dtype=dtype, device=device)
+    c = grid.cell_coords(pos).cpu().numpy()
+    assert (c[:, 0] == expect.clip(0, grid.shape[0] - 1)).all()
+    assert (c[:, 1] == expect[::-1].clip(0, grid.shape[1] - 1)).all()

@@ -77,10 +77,15 @@ class CellGrid:
 
     def cell_coords(self, pos: torch.Tensor) -> torch.Tensor:
         """Integer cell coordinates (N, dim), clamped into the grid (wrapped on periodic axes)."""
-        # per axis with Python scalars: no tensor from host data (a CUDA-graph capture forbids it)
+        # per axis with Python scalars: no tensor from host data (a CUDA-graph capture forbids it).
+        # The divisor is a device scalar made by a fill (no copy): divided by a Python number, a CUDA
+        # tensor is multiplied by its reciprocal instead, which can put a particle within an ulp of
+        # a cell face into the other cell than the correctly rounded (x - lo) / size of the cuda and
+        # cpp backends and of the CPU.
         cols = []
         for a in range(self.dim):
-            c = torch.floor((pos[:, a] - self.lo[a]) / self.cell_size[a]).to(torch.int64)
+            size = torch.full((), self.cell_size[a], dtype=pos.dtype, device=pos.device)
+            c = torch.floor((pos[:, a] - self.lo[a]) / size).to(torch.int64)
             if self.periodic[a]:
                 c = torch.remainder(c, self.shape[a])
             cols.append(c.clamp(min=0, max=self.shape[a] - 1))
