@@ -296,10 +296,9 @@ def main(argv=None):
         hits = {f.split("/sweeps/")[0] + "/sweeps" for f in a.folders if "/sweeps/" in f}
         archived = hits.pop() if len(hits) == 1 else None
     write_md(runs, Path(a.md), a.note, archived)
-    rows = [{k: v for k, v in r.items()} for r in runs]
     js = Path(a.json) if a.json else Path(a.md).with_suffix(".json")
     tmp = js.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(rows, indent=1) + "\n")
+    tmp.write_text(json.dumps(runs, indent=1) + "\n")
     tmp.replace(js)
     plot(runs, Path(a.png))
     for r in runs:
