@@ -13,7 +13,8 @@ them, under torch.profiler, and counts:
   of the fused kernels and the neighbour list, and the loops inductor generated; inductor's own
   bookkeeping is left out). It needs no GPU, so the effect of a compile scope can be seen before one
   is had; a GPU may split an inductor loop into more than one kernel, so a GPU count can be higher.
-- on CUDA: the device kernels (profiler CUDA events), which is what a graph replay launches.
+- on CUDA: the device kernels (profiler CUDA events), which is what a graph replay launches. (This
+  branch has not yet run on a GPU: no device machine could be had on 2026-12-16.)
 
 It prints a table and writes REPORT.md / REPORT.json.
 """
