@@ -72,7 +72,7 @@ def _in_guard(e) -> bool:
 
 def count(scope: str, device: torch.device, H: int, dtype=torch.float32) -> dict:
     """The counts of one compile scope (the CUDA-graph bodies called directly: patch
-    ``_Graphs._capture`` with ``_capture_without_graph`` first, as ``main`` does)."""
+    ``_Graphs._capture`` first so that it captures nothing, as ``main`` does)."""
     cfg = compose(["scene=dam_break", f"scene.H_over_dx={H}"])
     scfg = OmegaConf.to_object(cfg.solver)
     scfg.compile, scfg.compile_scope = True, scope

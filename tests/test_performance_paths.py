@@ -190,7 +190,7 @@ def test_graph_bodies_make_no_tensor_from_host_data(monkeypatch, over):
     assert not made, f"tensors made from host data inside the graph bodies: {made[:5]}"
 
 
-def test_whole_step_compile_launches_a_tenth_of_the_work_of_the_rhs_scope(monkeypatch):
+def test_whole_step_compile_launches_an_eighth_of_the_work_of_the_rhs_scope(monkeypatch):
     """The per-step floor of a small GPU run is one launch per operation. Under compile_scope=rhs
     the eager glue around the compiled right-hand sides (dt, blends, EOS, checks, carry, packing)
     is ~140 operations a step; compiling the whole step must fuse it into a few loops around the
@@ -198,14 +198,11 @@ def test_whole_step_compile_launches_a_tenth_of_the_work_of_the_rhs_scope(monkey
     import importlib.util
     import os
 
-    from torchsph import runner as R
-
     path = os.path.join(os.path.dirname(__file__), "..", "scripts", "count_step_kernels.py")
     spec = importlib.util.spec_from_file_location("count_step_kernels", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    monkeypatch.setattr(R._Graphs, "_capture", mod._capture_without_graph)
-    monkeypatch.setattr(R.torch.cuda, "graph_pool_handle", lambda: None)
+    _graphs_without_capture(monkeypatch)
     rhs, step = (mod.count(scope, torch.device("cpu"), 10) for scope in ("rhs", "step"))
     assert rhs["interactions"] == step["interactions"] == "fused"
     assert rhs["step"] > 100 and rhs["rebuild_step"] > rhs["step"]
