@@ -100,7 +100,8 @@ def record(case, sol, N, steps, wall, **extra):
            "steps": int(steps), "wall_s": round(wall, 4), "ms_per_step": round(1e3 * wall / max(steps, 1), 4),
            "particle_steps_per_s": N * steps / wall, "particle_evals_per_s": sol.stages * N * steps / wall,
            "dtype": str(sol.dtype).replace("torch.", ""), "compiled": sol.compiled, "cuda_graphs": sol.use_graphs,
-           "neighbors": sol.backend, "interactions": sol.interactions, "scope": sol.compile_scope, "rebuild_every": sol.cfg.rebuild_every, "skin_h": sol.cfg.skin, **extra}
+           "neighbors": sol.backend, "interactions": sol.interactions, "scope": sol.compile_scope, "rebuild_every": sol.cfg.rebuild_every, "skin_h": sol.cfg.skin,
+           "skin_h_end": round(sol.skin / sol.h, 4), **extra}  # skin_h_end > skin_h: the skin was enlarged (a flag)
     if sol.interactions == "fused" and sol.device.type == "cuda":  # threads per row of the fused kernels
         rec["fused_tpr"] = os.environ.get("TORCHSPH_FUSED_TPR") or "default"
     keep(rec, sol.device)
@@ -356,7 +357,7 @@ def main():
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs"))
     ap.add_argument("--only", default="", help="comma list: steps,variants,front,case3,large,3d,pw,nbrs,split (m1: only 1M fused+pairs; "
                     "case3_step, case3_reuse: add those Case 3 variants when a list is given; case3_nobase: skip the "
-                    "default Case 3 run; split_fused: profile the fused path only; steps_step: the steps sizes with "
+                    "default Case 3 run; case3_step_reuse: Case 3 with the whole step compiled and the list kept 4 steps; split_fused: profile the fused path only; steps_step: the steps sizes with "
                     "compile_scope=step)")
     ap.add_argument("--rebuild-every", type=int, default=1)
     ap.add_argument("--skin", type=float, default=0.1)
@@ -390,8 +391,14 @@ def main():
         for H, n in [(49, 2000), (100, 2000), (199, 2000), (700, 300), (1400, 100)]:
             dam_break_steps(H, dev, n, gover, mem=True)
     if want("case3"):
-        for re_, skin, scope in ((1, 0.1, "rhs"), (1, 0.1, "step"), (10, 0.5, "rhs")):
-            if scope == "step" and "case3_step" not in only and only:
+        # (rebuild_every, skin in h, compile_scope). A step moves a particle 0.25 h v / (c + v) at
+        # CFL 0.25, so a kept list (valid while no particle moved more than half the skin) of 4 steps
+        # with a 0.4 h skin holds up to v = c / 4 = 12.5 m/s; a faster particle is flagged, the skin
+        # doubled and the chunk redone (the record's skin_h_end then says so)
+        for re_, skin, scope in ((1, 0.1, "rhs"), (1, 0.1, "step"), (4, 0.4, "step"), (10, 0.5, "rhs")):
+            if scope == "step" and re_ == 1 and "case3_step" not in only and only:
+                continue
+            if scope == "step" and re_ == 4 and "case3_step_reuse" not in only:
                 continue
             if re_ == 10 and "case3_reuse" not in only and only:
                 continue

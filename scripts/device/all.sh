@@ -6,7 +6,7 @@
 # default 420 s;
 # the other steps then load the cached build in seconds), tc_build (torch-cluster's radius op, in the
 # background), check_fused, vdb3d, bench, sw_db, sw_tg, sw_pw (GPU multiruns for
-# scripts/speed_vs_error.py), hydro, check_e2e. Default: all, in that order.
+# scripts/speed_vs_error.py), hydro, kcount, check_e2e. Default: all, in that order.
 # On 2026-12-15 a call without the build step lost every step: the first step's 100 s ran out inside
 # the nvcc build, and torch's stale lock file then hung every later load (torchsph.cuda_ext.build_lock
 # now removes such a lock). The parallel build took 68 s on a fresh H100 machine (2026-12-15 18:27 UTC:
@@ -84,6 +84,9 @@ sw_db|sw_tg|sw_pw)  # speed_vs_error rows on the GPU (Hydra multiruns, default s
 hydro)  # the long hydrostatic tank at a resolution the CPU cannot afford (t* = 100)
   step hydro ${HY_TMO:-150} python -m torchsph scene=hydrostatic scene.resolution=${HY_RES:-40} scene.t_star_end=100 \
       device=cuda output.trajectory=false output.plots=false output.progress=false output.dir=$W/hydro ${HY_ARGS:-} ;;
+kcount)  # kernels one step launches per compile scope (scripts/count_step_kernels.py on the GPU, ~1 min)
+  step kcount ${KC_TMO:-120} python scripts/count_step_kernels.py --device cuda --report "$W/step_kernel_counts_gpu"
+  keep step_kernel_counts_gpu.json step_kernel_counts_gpu.md ;;
 check_e2e)
   step check_e2e ${E2E_TMO:-200} python scripts/gpu_checks.py --out "$W" --t-end ${E2E_TEND:-0.9} --frames 9 \
       --paths ${E2E_PATHS:-graphs,step,eager} --dtypes ${E2E_DTYPES:-float64,float32} ${E2E_FLAGS:-}
