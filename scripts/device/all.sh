@@ -6,7 +6,7 @@
 # default 420 s;
 # the other steps then load the cached build in seconds), tc_build (torch-cluster's radius op, in the
 # background), check_fused, vdb3d, bench, sw_db, sw_tg, sw_pw (GPU multiruns for
-# scripts/speed_vs_error.py), hydro, kcount, check_e2e. Default: all, in that order.
+# scripts/speed_vs_error.py), hydro, kcount, check_e2e. Default: all but hydro and kcount, in that order.
 # On 2026-12-15 a call without the build step lost every step: the first step's 100 s ran out inside
 # the nvcc build, and torch's stale lock file then hung every later load (torchsph.cuda_ext.build_lock
 # now removes such a lock). The parallel build took 68 s on a fresh H100 machine (2026-12-15 18:27 UTC:
