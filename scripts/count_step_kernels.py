@@ -45,22 +45,6 @@ BOOKKEEPING = ("##", "Torch-Compiled", "CompiledFunction", "TorchDynamo", "Compi
                "dynamo", "cudaStreamIsCapturing", "cudaLaunchKernel")
 
 
-class _Direct:
-    """A 'graph' that replays by calling its body (so the body's work is seen one operation at a time)."""
-
-    def __init__(self, body):
-        self.body = body
-
-    def replay(self):
-        self.body()
-
-
-def _capture_without_graph(self, body, warmup=2):
-    for _ in range(warmup):  # as the real capture: warm-up calls (compilation), then the recorded body
-        body()
-    return _Direct(body)
-
-
 def _in_guard(e) -> bool:
     p = e.cpu_parent
     while p is not None:
@@ -71,8 +55,8 @@ def _in_guard(e) -> bool:
 
 
 def count(scope: str, device: torch.device, H: int, dtype=torch.float32) -> dict:
-    """The counts of one compile scope (the CUDA-graph bodies called directly: patch
-    ``_Graphs._capture`` first so that it captures nothing, as ``main`` does)."""
+    """The counts of one compile scope (the CUDA-graph bodies called directly: call
+    ``runner.replay_graphs_by_direct_calls`` first, as ``main`` does)."""
     cfg = compose(["scene=dam_break", f"scene.H_over_dx={H}"])
     scfg = OmegaConf.to_object(cfg.solver)
     scfg.compile, scfg.compile_scope = True, scope
@@ -95,6 +79,7 @@ def _count(cfg, scfg, scope, device, dtype) -> dict:
            "interactions": sol.interactions, "neighbors": sol.backend}
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
     for name, body in (("rebuild_step", g._both_run), ("step", g._core_run)):
+        body()  # a first call outside the profile (a body the run has not called yet compiles here)
         with profile(activities=acts) as prof:
             body()
             if device.type == "cuda":
@@ -126,8 +111,7 @@ def main(argv=None):
     ap.add_argument("--report", default=os.path.join(os.path.dirname(__file__), "..", "docs", "step_kernel_counts"))
     a = ap.parse_args(argv)
     dev = torch.device(a.device)
-    R._Graphs._capture = _capture_without_graph
-    R.torch.cuda.graph_pool_handle = lambda: None
+    R.replay_graphs_by_direct_calls()
     rows = [count(s, dev, a.H) for s in ("rhs", "step")]
     what = "device kernels (torch.profiler CUDA events)" if dev.type == "cuda" else \
         "operations that do work (aten ops other than views and allocations, custom ops, inductor loops)"

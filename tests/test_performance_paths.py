@@ -30,12 +30,7 @@ def _graphs_without_capture(monkeypatch):
     """The CUDA-graph path on a CPU: each 'graph' replays by calling its body directly."""
     from torchsph import runner as R
 
-    class Direct:
-        def __init__(self, body):
-            self.replay = body
-
-    monkeypatch.setattr(R._Graphs, "_capture", lambda self, body, warmup=2: Direct(body))
-    monkeypatch.setattr(R.torch.cuda, "graph_pool_handle", lambda: None)
+    R.replay_graphs_by_direct_calls(monkeypatch.setattr)
 
 
 def test_compiled_step_matches_eager():

@@ -101,6 +101,22 @@ def resolve_cuda_graphs(value, device: torch.device, compiled: bool) -> bool:
     return on
 
 
+class _DirectReplay:
+    """Stands in for a captured CUDA graph: replaying it calls the body."""
+
+    def __init__(self, body):
+        self.replay = body
+
+
+def replay_graphs_by_direct_calls(setattr_=setattr) -> None:
+    """Run the CUDA-graph path (static buffers, packing, rebuild handling) without capturing
+    anything: each 'graph' replays by calling its body. This lets the path run on a CPU (tests) and
+    lets a profiler see a body's work one operation at a time (scripts/count_step_kernels.py).
+    setattr_: pass pytest's monkeypatch.setattr to undo it after a test."""
+    setattr_(_Graphs, "_capture", lambda self, body, warmup=2: _DirectReplay(body))
+    setattr_(torch.cuda, "graph_pool_handle", lambda: None)
+
+
 class _Graphs:
     """CUDA-graph execution of Solver.step on static buffers (one set per particle count and
     neighbour capacity).
