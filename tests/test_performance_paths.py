@@ -9,7 +9,7 @@ import torch
 from omegaconf import OmegaConf
 
 from torchsph.app import build_scene, compose
-from torchsph.runner import Runner, Solver, resolve_compile, resolve_cuda_graphs
+from torchsph.runner import Runner, Solver, resolve_compile, resolve_compile_scope, resolve_cuda_graphs
 
 
 def _solver(**over):
@@ -80,6 +80,17 @@ def test_mode_resolution_raises_instead_of_falling_back():
         resolve_cuda_graphs(True, gpu, False)
     with pytest.raises(ValueError):
         resolve_compile("maybe", cpu)
+
+
+def test_compile_scope_auto_compiles_the_whole_step_only_for_graphs_on_fused_kernels():
+    assert resolve_compile_scope("auto", compiled=True, use_graphs=True, fused=True) == "step"
+    for compiled, graphs, fused in ((True, True, False), (True, False, True), (False, False, True)):
+        assert resolve_compile_scope("auto", compiled, graphs, fused) == "rhs"
+    assert resolve_compile_scope("step", True, False, False) == "step"  # asked for: kept
+    with pytest.raises(ValueError, match="compile_scope"):
+        resolve_compile_scope("graph", True, True, True)
+    with pytest.raises(ValueError, match="compile_scope"):
+        _solver(compile_scope="everything")
 
 
 def test_graph_buffer_bookkeeping_matches_eager(monkeypatch):

@@ -29,7 +29,7 @@ class SolverConfig:
     max_neighbors: Optional[int] = None  # None: sized from the initial state
     interactions: str = "auto"  # auto (fused where the scene's terms allow) | fused | pairs (torchsph.fused)
     compile: str = "auto"  # torch.compile: auto (on for CUDA, off on CPUs) | true | false
-    compile_scope: str = "rhs"  # rhs (right-hand side + stage update) | step (the whole step)
+    compile_scope: str = "rhs"  # rhs (right-hand side + stage update) | step (the whole step) | auto (step for graphs on fused kernels)
     cuda_graphs: Optional[bool] = None  # replay the compiled step as a CUDA graph (None: on when compiled on CUDA)
     graph_rebuild: bool = True  # capture the neighbour rebuild in a graph too (cuda backend)
 

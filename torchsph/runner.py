@@ -101,6 +101,19 @@ def resolve_cuda_graphs(value, device: torch.device, compiled: bool) -> bool:
     return on
 
 
+def resolve_compile_scope(value, compiled: bool, use_graphs: bool, fused: bool) -> str:
+    """solver.compile_scope: "rhs", "step" or "auto". auto is "step" where a whole step is one
+    CUDA graph on the fused kernels (compiled, graphs on, interactions=fused), where removing the
+    eager launches between the kernels is what pays; otherwise "rhs" (the pair path would inline
+    three right-hand sides into one long compile, and without graphs nothing is saved)."""
+    scope = "auto" if value is None else str(value)
+    if scope not in ("rhs", "step", "auto"):
+        raise ValueError(f"solver.compile_scope must be rhs, step or auto, got {scope!r}")
+    if scope == "auto":
+        return "step" if (compiled and use_graphs and fused) else "rhs"
+    return scope
+
+
 class _DirectReplay:
     """Stands in for a captured CUDA graph: replaying it calls the body."""
 
@@ -375,9 +388,8 @@ class Solver:
         # packing into the static buffers -- so that inductor fuses the many small elementwise
         # ops and reductions that run eagerly under "rhs" (about 140 kernels per step on a GPU,
         # the per-step floor at small N); longer compile. "rhs": right-hand side and stage update only.
-        self.compile_scope = str(getattr(solver_cfg, "compile_scope", "rhs"))
-        if self.compile_scope not in ("rhs", "step"):
-            raise ValueError(f"solver.compile_scope must be rhs or step, got {self.compile_scope!r}")
+        self.compile_scope = resolve_compile_scope(getattr(solver_cfg, "compile_scope", "rhs"), self.compiled,
+                                                   self.use_graphs, self.fused is not None)
         self._core_fn = self._core
         if self.compiled and self.compile_scope == "step":
             # one compiled region, not nested ones: the parts run raw inside it
