@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
 
-CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
 EXIT_INPUT, EXIT_BLOWUP, EXIT_INTERNAL, EXIT_INTERRUPTED = 2, 3, 1, 130
 
@@ -118,10 +116,10 @@ def main() -> None:
     try:
         import hydra
 
-        from .config import register_configs
+        from .config import conf_dir, register_configs
 
         register_configs()
-        hydra.main(config_path=str(CONF_DIR), config_name="config", version_base=None)(_app)()
+        hydra.main(config_path=str(conf_dir()), config_name="config", version_base=None)(_app)()
     except KeyboardInterrupt:
         if full:
             raise

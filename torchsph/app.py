@@ -43,11 +43,10 @@ def compose(overrides: list[str] | None = None):
     from hydra import compose as hcompose
     from hydra import initialize_config_dir
 
-    from .__main__ import CONF_DIR
-    from .config import register_configs
+    from .config import conf_dir, register_configs
 
     register_configs()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base=None):
         return hcompose(config_name="config", overrides=list(overrides or []))
 
 

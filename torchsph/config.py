@@ -7,6 +7,7 @@ Top-level keys: device (cpu | cuda), dtype (float32 | float64), seed.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Optional
 
 from omegaconf import MISSING
@@ -63,6 +64,12 @@ class Config:
     device: str = "cpu"
     dtype: str = "float32"
     seed: int = 0
+
+
+def conf_dir() -> Path:
+    """The folder of Hydra configs (``config.yaml`` and the groups): the source tree's top-level
+    ``conf/`` beside the package."""
+    return Path(__file__).resolve().parent.parent / "conf"
 
 
 class ConfigError(ValueError):
