@@ -1,0 +1,239 @@
+#!/usr/bin/env python3
+"""Dataset generation speed for dam_break_2d: trajectories per hour and particle-steps/s.
+
+  python scripts/benchmarks/dataset_speed.py --out results/dataset_speed/h100            (GPU: solo, B = 1, 8, 32, 100)
+  python scripts/benchmarks/dataset_speed.py --out results/dataset_speed/h100 --full     (+ the whole 100-trajectory dataset, timed)
+  python scripts/benchmarks/dataset_speed.py --device cpu --H-over-dx 20 --steps 40 --batches 1,8 --out results/dataset_speed/cpu
+
+Cases (each measured on the device given, after ``--warmup`` steps that hold compilation and
+CUDA-graph capture):
+  solo        one member as its own system (``dataset.batch_size=1``)
+  batch B     B members as one system (``torchsph.dataset.batch``), for each B of ``--batches``
+  joblib J    (CPU only; ``--jobs J``, default 2) J solo trajectories in J processes at once
+Each runs ``--steps`` time steps (the members' own adaptive dt; a trajectory of the recipe, 4 s
+at c0 = 50 m/s, takes ``steps_per_trajectory`` steps, estimated from the measured mean dt), and
+reports
+  particle_steps_per_s   = particles (all members, walls included) x steps / wall
+  trajectories_per_hour  = 3600 x members / (steps_per_trajectory x wall / steps)
+``--full`` then generates the recipe's whole dataset (100 trajectories, 401 frames) into a new
+folder ``OUT/full/<date_time>`` with ``dataset.batch_size=--full-batch`` (default auto) and records its wall time.
+
+Results are written after every case into OUT/dataset_speed.json (a list of records with the
+device name, torch version and date) and OUT/dataset_speed.md (a table); progress is printed as
+it goes. ``--set key=value`` passes overrides to the dataset config (e.g. solver.compile_scope=step).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))  # the checkout's torchsph
+
+T_TRAJECTORY = 4.0  # s: 401 frames 0.01 s apart
+
+
+def compose(overrides):
+    from hydra import compose as hcompose
+    from hydra import initialize_config_dir
+
+    from torchsph.config import conf_dir
+    from torchsph.dataset.config import register
+
+    register()
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base=None):
+        return hcompose(config_name="dataset_app", overrides=list(overrides))
+
+
+def device_name(device: str) -> str:
+    if device.startswith("cuda"):
+        return torch.cuda.get_device_name(torch.device(device))
+    return f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} threads"
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def time_members(overrides: list[str], B: int, steps: int, warmup: int, device: str) -> dict:
+    """Run B members as one system for ``warmup`` + ``steps`` steps; the timed part's figures."""
+    from torchsph.dataset.batch import combine
+    from torchsph.dataset.config import seed_of
+    from torchsph.dataset.generate import DTYPES, make_member
+    from torchsph.runner import Runner
+    from torchsph.solver import Solver
+
+    cfg = compose(overrides)
+    ds = cfg.dataset
+    if device.startswith("cuda"):
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats()
+    t_build = time.perf_counter()
+    members = [make_member(cfg, k, "train", k, seed_of(ds, k, 0)) for k in range(B)]
+    h = cfg.solver.h_over_dx * members[0].scene.dx
+    scene, _ = combine([m.scene for m in members], h)
+    solver = Solver(scene, cfg.solver, cfg.device, DTYPES[cfg.dtype], tuple(cfg.run.density_bounds))
+    runner = Runner(solver, cfg.run.sync_every, warmup)
+    runner.start()
+    build_s = time.perf_counter() - t_build
+    t0 = time.perf_counter()
+    runner.advance_to(T_TRAJECTORY)
+    sync(device)
+    setup_s = time.perf_counter() - t0
+    s0, tt0 = runner.step_count, runner.t
+    runner.max_steps = warmup + steps
+    t1 = time.perf_counter()
+    runner.advance_to(T_TRAJECTORY)
+    sync(device)
+    wall = time.perf_counter() - t1
+    n_steps = runner.step_count - s0
+    mean_dt = (runner.t - tt0) / max(n_steps, 1)
+    steps_per_traj = T_TRAJECTORY / mean_dt
+    n = scene.state.n
+    mem = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else None
+    return {"members": B, "particles": n, "particles_per_member": n // B, "steps": n_steps, "wall_s": wall,
+            "setup_s": setup_s, "build_s": build_s, "s_per_step": wall / max(n_steps, 1),
+            "particle_steps_per_s": n * n_steps / wall, "mean_dt": mean_dt,
+            "steps_per_trajectory": steps_per_traj,
+            "trajectories_per_hour": 3600.0 * B / (steps_per_traj * wall / max(n_steps, 1)),
+            "interactions": solver.interactions, "neighbors": solver.backend, "compiled": solver.compiled,
+            "cuda_graphs": solver.use_graphs, "max_memory_MiB": mem}
+
+
+def _solo_job(args):
+    overrides, steps, warmup = args
+    torch.set_num_threads(1)
+    return time_members(overrides, 1, steps, warmup, "cpu")
+
+
+def time_joblib(overrides: list[str], jobs: int, steps: int, warmup: int) -> dict:
+    """``jobs`` solo members in ``jobs`` processes at once (one thread each): the aggregate rate."""
+    from joblib import Parallel, delayed
+
+    t0 = time.perf_counter()
+    recs = Parallel(n_jobs=jobs)(delayed(_solo_job)((overrides, steps, warmup)) for _ in range(jobs))
+    total = time.perf_counter() - t0
+    wall = max(r["wall_s"] for r in recs)
+    n = sum(r["particles"] for r in recs)
+    spt = recs[0]["steps_per_trajectory"]
+    steps_done = min(r["steps"] for r in recs)
+    return {"members": jobs, "particles": n, "particles_per_member": recs[0]["particles"], "steps": steps_done,
+            "wall_s": wall, "setup_s": total - wall, "s_per_step": wall / max(steps_done, 1),
+            "particle_steps_per_s": n * steps_done / wall, "mean_dt": recs[0]["mean_dt"], "steps_per_trajectory": spt,
+            "trajectories_per_hour": 3600.0 * jobs / (spt * wall / max(steps_done, 1)),
+            "interactions": recs[0]["interactions"], "neighbors": recs[0]["neighbors"],
+            "compiled": recs[0]["compiled"], "cuda_graphs": False, "max_memory_MiB": None}
+
+
+def time_full(overrides: list[str], out: Path, batch) -> dict:
+    from torchsph.dataset import generate
+
+    out = out / datetime.datetime.now().strftime("%Y%m%d_%H%M%S")  # a fresh folder: a rerun must not resume
+    cfg = compose(overrides + [f"output.dir={out}", f"dataset.batch_size={batch}"])
+    t0 = time.perf_counter()
+    root = generate(cfg)
+    wall = time.perf_counter() - t0
+    meta = json.loads((root / "metadata.json").read_text())
+    n_traj = meta["num_trajs_train"] + meta["num_trajs_valid"] + meta["num_trajs_test"]
+    return {"members": n_traj, "particles": meta["num_particles_max"], "wall_s": wall,
+            "trajectories_per_hour": 3600.0 * n_traj / wall, "steps_total": meta["provenance"]["steps_total"],
+            "batch_sizes": meta["provenance"]["batch_sizes"], "dataset": str(root),
+            "replaced_seeds": len(meta["replaced_seeds"])}
+
+
+def write(out: Path, records: list[dict], header: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "dataset_speed.json.tmp"
+    tmp.write_text(json.dumps({**header, "records": records}, indent=1))
+    os.replace(tmp, out / "dataset_speed.json")
+    lines = [f"# dam_break_2d dataset generation speed", "",
+             f"{header['device_name']}, torch {header['torch']}, {header['date']}, H/dx = {header['H_over_dx']}, "
+             f"overrides: {' '.join(header['overrides']) or 'none'}", "",
+             "| case | members | particles | steps timed | s/step | particle-steps/s | steps/trajectory | "
+             "trajectories/hour | vs solo |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    solo = next((r for r in records if r["case"] == "solo" and "error" not in r), None)
+    for r in records:
+        if "error" in r:
+            lines.append(f"| {r['case']} | {r.get('members', '')} | | | | | | failed: {r['error']} | |")
+            continue
+        if r["case"] == "full":
+            lines.append(f"| full dataset ({r['members']} trajectories, batch {r['batch_sizes']}) | {r['members']} | "
+                         f"{r['particles']:,} each | {r['steps_total']:,} (all) | | | | "
+                         f"{r['trajectories_per_hour']:.3g} (wall {r['wall_s']:.0f} s) | |")
+            continue
+        ratio = f"{r['trajectories_per_hour'] / solo['trajectories_per_hour']:.2f}x" if solo else ""
+        lines.append(f"| {r['case']} | {r['members']} | {r['particles']:,} | {r['steps']} | {r['s_per_step']:.3g} | "
+                     f"{r['particle_steps_per_s']:.3g} | {r['steps_per_trajectory']:.0f} | "
+                     f"{r['trajectories_per_hour']:.3g} | {ratio} |")
+    tmp = out / "dataset_speed.md.tmp"
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, out / "dataset_speed.md")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--H-over-dx", type=float, default=50.0, help="resolution (the recipe's 50: 5,000 fluid particles)")
+    ap.add_argument("--batches", default="1,8,32,100", help="batch sizes B (1 is the solo case)")
+    ap.add_argument("--steps", type=int, default=None, help="timed steps per case (default 1000 on GPUs, 50 on CPUs)")
+    ap.add_argument("--warmup", type=int, default=None, help="untimed steps first (default 30 on GPUs, 5 on CPUs)")
+    ap.add_argument("--jobs", type=int, default=2, help="joblib processes of the CPU case (0: none)")
+    ap.add_argument("--full", action="store_true", help="also generate the whole dataset, timed")
+    ap.add_argument("--full-batch", default="auto", help="dataset.batch_size of the --full run")
+    ap.add_argument("--set", action="append", default=[], help="an override for the dataset config (repeatable)")
+    args = ap.parse_args(argv)
+    gpu = args.device.startswith("cuda")
+    steps = args.steps or (1000 if gpu else 50)
+    warmup = args.warmup if args.warmup is not None else (30 if gpu else 5)
+    overrides = ["dataset=dam_break_2d", f"scene.H_over_dx={args.H_over_dx}", f"device={args.device}", *args.set]
+    header = {"device": args.device, "device_name": device_name(args.device), "torch": torch.__version__,
+              "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+              "H_over_dx": args.H_over_dx, "overrides": args.set, "steps": steps, "warmup": warmup}
+    print(f"dataset_speed: {header['device_name']}, torch {header['torch']}", flush=True)
+    records: list[dict] = []
+    cases = [("solo" if b == 1 else f"batch {b}", b) for b in (int(x) for x in args.batches.split(",") if x.strip())]
+    if not gpu and args.jobs > 0:
+        cases.append((f"joblib {args.jobs} jobs", -args.jobs))
+    for name, b in cases:
+        print(f"dataset_speed: {name} ...", flush=True)
+        try:
+            rec = time_joblib(overrides, -b, steps, warmup) if b < 0 else time_members(overrides, b, steps, warmup,
+                                                                                     args.device)
+            rec = {"case": name, **rec}
+            print(f"dataset_speed: {name}: {rec['particles']:,} particles, {rec['s_per_step'] * 1e3:.3g} ms/step, "
+                  f"{rec['particle_steps_per_s']:.3g} particle-steps/s, {rec['trajectories_per_hour']:.3g} "
+                  f"trajectories/hour", flush=True)
+        except Exception as err:  # a case that cannot run (e.g. out of memory) is recorded, the rest go on
+            traceback.print_exc()
+            rec = {"case": name, "members": abs(b), "error": f"{type(err).__name__}: {str(err).splitlines()[0][:200]}"}
+            if gpu:
+                torch.cuda.empty_cache()
+        records.append(rec)
+        write(args.out, records, header)
+    if args.full:
+        print("dataset_speed: the full dataset ...", flush=True)
+        try:
+            rec = {"case": "full", **time_full(overrides, args.out / "full", args.full_batch)}
+            print(f"dataset_speed: full: {rec['members']} trajectories in {rec['wall_s']:.1f} s", flush=True)
+        except Exception as err:
+            traceback.print_exc()
+            rec = {"case": "full", "error": f"{type(err).__name__}: {str(err).splitlines()[0][:200]}"}
+        records.append(rec)
+        write(args.out, records, header)
+    print(f"dataset_speed: results in {args.out}/dataset_speed.md", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

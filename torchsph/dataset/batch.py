@@ -1,0 +1,143 @@
+"""B trajectories as one particle system: members side by side in space, never neighbours.
+
+``combine(scenes)`` places member k's particles and domain box on a grid in the first two axes,
+centred on the origin, with a gap of ``GAP_H`` smoothing lengths between neighbouring boxes (more than the kernel support 2 h plus
+any neighbour skin the solver grows), and returns one Scene (``dataclasses.replace`` of the first
+member's, so every field a scene carries is kept) whose domain is the union box. The neighbour
+search then never pairs particles of different members: they do not interact, and each member
+evolves as it would alone, on a common time step (the smallest of the members' stable steps
+unless ``solver.dt`` is fixed; with a fixed dt a member equals its solo run to round-off, the
+order of the neighbour sums being the only difference).
+
+What can batch: members with equal terms, boundary and EOS (``batch_key``) and a scene with no
+periodic axis and no term tied to absolute positions (a deposition centre): parameters that change
+only geometry or the initial state batch (column aspect, velocity noise, obstacle position); those
+that change the terms (the pressure-wave amplitude, sigma, pulse length; c0) run solo or in batches
+of equal terms; periodic scenes (Taylor-Green) run solo.
+
+Per-member checks at every frame (``member_violations``): a member whose fluid leaves its own box
+or turns non-finite stops the batch, as does the solver's own stop for the whole system; the batch
+is then resolved (``torchsph.dataset.pipeline.resolve``): the members named run solo, and a stop
+of the whole system halves the batch until the bad seeds run alone.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..domain import Domain
+from ..state import FLUID, ParticleState
+
+GAP_H = 8.0  # gap between member boxes, in smoothing lengths
+
+
+@dataclass
+class Layout:
+    """Where each member sits in the combined system: particle slices and position offsets (m)."""
+
+    starts: list[int]
+    counts: list[int]
+    offsets: list[np.ndarray]  # (dim,) added to the member's positions
+    boxes: list[tuple[np.ndarray, np.ndarray]]  # each member's domain box in combined coordinates
+
+    def slice(self, k: int) -> slice:
+        return slice(self.starts[k], self.starts[k] + self.counts[k])
+
+
+def batch_key(scene):
+    """Members with equal keys may share one system (None: the scene cannot batch)."""
+    if scene.domain.any_periodic:
+        return None
+    if any(hasattr(t, "centre") for t in scene.terms):
+        return None
+    # dx (and h) to 12 digits: members whose dx differs by round-off (column_aspect sets H = n_y dx,
+    # H_over_dx = n_y) are the same system
+    return (repr(scene.terms), repr(scene.boundary), repr(scene.eos), scene.dim, f"{scene.dx:.12g}",
+            f"{getattr(scene, 'h', 0.0):.12g}", repr(getattr(scene, "kernel", None)), scene.nu, scene.rho0)
+
+
+def grid_shape(B: int, pitch: tuple[float, float]) -> tuple[int, int]:
+    """(columns, rows) of the member grid: the layout whose larger side is shortest."""
+    best = None
+    for ncol in range(1, B + 1):
+        nrow = -(-B // ncol)
+        side = max(ncol * pitch[0], nrow * pitch[1])
+        if best is None or side < best[0] - 1e-12:
+            best = (side, ncol, nrow)
+    return best[1], best[2]
+
+
+def combine(scenes, h: float) -> tuple[object, Layout]:
+    """One scene holding every member of ``scenes`` (which share a batch_key), and the layout.
+
+    The members' boxes sit on a grid in the first two axes (pitch = the largest box plus the gap),
+    centred on the origin: the largest coordinate grows like sqrt(B) box sizes, which keeps the
+    float32 position resolution (its ulp at that coordinate) close to a solo run's. A single
+    scene is returned unchanged."""
+    first = scenes[0]
+    if len(scenes) == 1:
+        n = first.state.n
+        return first, Layout([0], [n], [np.zeros(first.dim)],
+                             [(np.array(first.domain.lo, float), np.array(first.domain.hi, float))])
+    if batch_key(first) is None or any(batch_key(s) != batch_key(first) for s in scenes):
+        raise ValueError("these scenes cannot run as one batch (periodic, position-dependent or unequal terms)")
+    gap = GAP_H * h
+    dim = first.dim
+    size = np.max([np.array(s.domain.hi, float) - np.array(s.domain.lo, float) for s in scenes], axis=0)
+    pitch = (size[0] + gap, size[1] + gap)
+    ncol, nrow = grid_shape(len(scenes), pitch)
+    centre = (0.5 * (ncol * pitch[0] - gap), 0.5 * (nrow * pitch[1] - gap))
+    starts, counts, offsets, boxes, states = [], [], [], [], []
+    start = 0
+    for k, s in enumerate(scenes):
+        i, j = k % ncol, k // ncol
+        off = np.zeros(dim)
+        off[0] = i * pitch[0] - centre[0] - s.domain.lo[0]
+        off[1] = j * pitch[1] - centre[1] - s.domain.lo[1]
+        lo = np.array(s.domain.lo, float) + off
+        hi = np.array(s.domain.hi, float) + off
+        st = s.state
+        states.append(st.replace(pos=st.pos + torch.tensor(off, dtype=st.pos.dtype)))
+        starts.append(start)
+        counts.append(st.n)
+        offsets.append(off)
+        boxes.append((lo, hi))
+        start += st.n
+    parts = {}
+    for f in dataclasses.fields(ParticleState):
+        vals = [getattr(s, f.name) for s in states]
+        parts[f.name] = None if vals[0] is None else torch.cat(vals)
+    parts["pid"] = torch.arange(start)
+    lo = tuple(float(min(b[0][a] for b in boxes)) for a in range(dim))
+    hi = tuple(float(max(b[1][a] for b in boxes)) for a in range(dim))
+    scene = dataclasses.replace(first, state=ParticleState(**parts), domain=Domain(lo, hi, first.domain.periodic),
+                                diagnostics=None, plots=None, probes=(), probe_every=0,
+                                meta={**first.meta, "batch_size": len(scenes)})
+    return scene, Layout(starts, counts, offsets, boxes)
+
+
+def member_violations(pos: np.ndarray, ptype: np.ndarray, layout: Layout) -> list[int]:
+    """Members whose fluid particles are non-finite or outside their own box (pos: combined, (N, dim))."""
+    bad = []
+    for k in range(len(layout.starts)):
+        sl = layout.slice(k)
+        p = pos[sl][ptype[sl] == FLUID]
+        lo, hi = layout.boxes[k]
+        if not np.isfinite(p).all() or (p < lo).any() or (p > hi).any():
+            bad.append(k)
+    return bad
+
+
+def auto_batch_size(n_particles: int, device, pending: int, max_batch: int) -> int:
+    """batch_size=auto: on CUDA, as many members as fit in half the free memory at an estimated
+    4 KiB per particle (neighbour list, pair buffers, RK stages), at most ``max_batch`` and the
+    pending count; on CPUs 1 (a CPU step is compute-bound: batching gains nothing there)."""
+    dev = torch.device(device)
+    if dev.type != "cuda":
+        return 1
+    free, _ = torch.cuda.mem_get_info(dev)
+    fit = int(0.5 * free // (4096 * max(n_particles, 1)))
+    return max(1, min(max_batch, pending, fit))

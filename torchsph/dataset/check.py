@@ -1,0 +1,224 @@
+"""``python -m torchsph.dataset.check DIR``: validate a dataset folder in the LagrangeBench layout.
+
+Checks, in order (the first failure is printed as one line, exit status 1; a folder that cannot be
+read at all gives 2):
+  * the folder name carries ``(?:2D|3D)_[A-Z]{3}`` and its dimension matches ``metadata.json``;
+  * metadata.json has every key LagrangeBench reads (``REQUIRED``), dt * write_every > 0;
+  * force.py defines ``force_fn`` when the metadata gives gravity (or the case is DAM);
+  * every split file with trajectories holds groups ``00000``, ``00001``, ... (as many as the
+    metadata's num_trajs_*), each with ``position`` (T, N, dim) float32 and ``particle_type`` (N,)
+    int32 with values in {-1, 0, 1, 2, 3}; N = num_particles_max (or padded with -1 to it), T equal
+    within a split and equal to the metadata's sequence length; positions finite;
+  * the statistics recomputed from the positions (``torchsph.dataset.stats``) agree with the
+    metadata's vel/acc mean and std.
+It then draws ``check.png`` (``--png PATH`` to put it elsewhere, ``--no-png`` to skip): up to three
+training trajectories at four times, and histograms of the normalised velocities and accelerations.
+Exit status 0 on a valid dataset, with one summary line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .stats import compare, displacements, statistics
+
+REQUIRED = ("dim", "dx", "dt", "write_every", "bounds", "periodic_boundary_conditions", "default_connectivity_radius",
+            "num_particles_max", "vel_mean", "vel_std", "acc_mean", "acc_std", "sequence_length_train",
+            "sequence_length_test", "num_trajs_train", "num_trajs_test")
+SPLITS = {"train": ("num_trajs_train", "sequence_length_train"), "valid": ("num_trajs_valid", "sequence_length_test"),
+          "test": ("num_trajs_test", "sequence_length_test")}
+TYPES = {-1, 0, 1, 2, 3}
+
+
+class DatasetInvalid(Exception):
+    """The dataset breaks the contract; the message is one line."""
+
+
+def _groups(f: h5py.File) -> list[str]:
+    return sorted(f.keys())
+
+
+def check_dataset(root: Path) -> dict:
+    """Every check of the module docstring; returns a summary dict, raises DatasetInvalid."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root} is not a folder")
+    m = re.search(r"(?:2D|3D)_[A-Z]{3}", root.name)
+    if not m:
+        raise DatasetInvalid(f"folder name {root.name!r} has no '2D_XXX' / '3D_XXX' case code (LagrangeBench reads it)")
+    meta_path = root / "metadata.json"
+    if not meta_path.exists():
+        raise DatasetInvalid("metadata.json is missing (the merge has not run)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except ValueError as err:
+        raise DatasetInvalid(f"metadata.json is not valid JSON: {err}") from None
+    missing = [k for k in REQUIRED if k not in meta]
+    if missing:
+        raise DatasetInvalid(f"metadata.json lacks {', '.join(missing)}")
+    dim = int(meta["dim"])
+    if int(root.name[m.start()]) != dim:
+        raise DatasetInvalid(f"the folder name says {root.name[m.start():m.start() + 2]} but metadata.json has dim={dim}")
+    for key in ("bounds", "periodic_boundary_conditions", "vel_mean", "vel_std", "acc_mean", "acc_std"):
+        if len(meta[key]) != dim:
+            raise DatasetInvalid(f"metadata.json {key} has {len(meta[key])} entries for dim={dim}")
+    if not float(meta["dt"]) * float(meta["write_every"]) > 0:
+        raise DatasetInvalid(f"metadata.json dt * write_every must be positive, got {meta['dt']} * {meta['write_every']}")
+    if float(meta.get("g", 0.0) or 0.0) > 0 or root.name[m.start() + 3:m.start() + 6] == "DAM":
+        fp = root / "force.py"
+        if not fp.exists() or "def force_fn" not in fp.read_text():
+            raise DatasetInvalid("force.py with force_fn(r) is missing (LagrangeBench needs it for cases with gravity)")
+    nmax = int(meta["num_particles_max"])
+    items = []
+    summary = {}
+    for split, (count_key, len_key) in SPLITS.items():
+        n_traj = int(meta.get(count_key, 0) or 0)
+        path = root / f"{split}.h5"
+        if n_traj == 0:
+            continue
+        if not path.exists():
+            raise DatasetInvalid(f"{split}.h5 is missing ({count_key}={n_traj} in metadata.json)")
+        with h5py.File(path, "r") as f:
+            names = _groups(f)
+            expect = [f"{i:05d}" for i in range(n_traj)]
+            if names != expect:
+                raise DatasetInvalid(f"{split}.h5 holds groups {names[:3]}{'...' if len(names) > 3 else ''} "
+                                     f"({len(names)}), metadata.json says {n_traj} (00000..{n_traj - 1:05d})")
+            T0 = None
+            for g in names:
+                where = f"{split}.h5/{g}"
+                if "position" not in f[g] or "particle_type" not in f[g]:
+                    raise DatasetInvalid(f"{where} lacks position or particle_type")
+                pos, pt = f[g]["position"], f[g]["particle_type"]
+                if pos.dtype != np.float32 or pt.dtype != np.int32:
+                    raise DatasetInvalid(f"{where}: position is {pos.dtype} and particle_type {pt.dtype} "
+                                         "(float32 and int32 expected)")
+                if pos.ndim != 3 or pos.shape[2] != dim or pt.shape != (pos.shape[1],):
+                    raise DatasetInvalid(f"{where}: position {pos.shape}, particle_type {pt.shape} (T x N x {dim}, N)")
+                T, N = pos.shape[:2]
+                types = set(np.unique(pt[()]).tolist())
+                if not types <= TYPES:
+                    raise DatasetInvalid(f"{where}: particle types {sorted(types - TYPES)} are not LagrangeBench's")
+                if N > nmax or (N < nmax and -1 not in types):
+                    raise DatasetInvalid(f"{where}: {N} particles, num_particles_max is {nmax} (pad with type -1)")
+                if 0 not in types:
+                    raise DatasetInvalid(f"{where}: no fluid particles")
+                T0 = T if T0 is None else T0
+                if T != T0:
+                    raise DatasetInvalid(f"{split}.h5: trajectories differ in length ({T0} and {T} frames at {g})")
+                if not np.isfinite(pos[()]).all():
+                    raise DatasetInvalid(f"{where}: position holds NaN or infinite values")
+                if "time" in f[g]:  # torchsph's extra: frames exactly dt * write_every apart
+                    gaps = np.diff(f[g]["time"][()])
+                    spacing = float(meta["dt"]) * float(meta["write_every"])
+                    if gaps.size and not np.allclose(gaps, spacing, rtol=1e-6, atol=0):
+                        raise DatasetInvalid(f"{where}: frames are {gaps.min():.6g}..{gaps.max():.6g} s apart, "
+                                             f"metadata.json dt * write_every = {spacing:.6g} s")
+                items.append((path, g))
+            if int(meta[len_key]) != T0:
+                raise DatasetInvalid(f"{split}.h5 has {T0} frames per trajectory, metadata.json {len_key}={meta[len_key]}")
+            if T0 < 3:
+                raise DatasetInvalid(f"{split}.h5 has {T0} frames: an acceleration needs three")
+            summary[split] = (n_traj, T0)
+    if "train" not in summary:
+        raise DatasetInvalid("no training trajectories")
+
+    def reopen(item):
+        path, g = item
+        with h5py.File(path, "r") as f:
+            return f[g]["position"][()], f[g]["particle_type"][()]
+
+    found = statistics(items, bounds=meta["bounds"], periodic=meta["periodic_boundary_conditions"], reopen=reopen)
+    diff = compare(found, meta)
+    if diff:
+        raise DatasetInvalid(diff)
+    return {"meta": meta, "splits": summary, "items": items, "stats": found}
+
+
+def draw(root: Path, result: dict, png: Path) -> Path:
+    """check.png: up to three training trajectories at four times, histograms of the normalised
+    velocities and accelerations (all trajectories of the training split, fluid particles)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    meta = result["meta"]
+    train = [it for it in result["items"] if it[0].name == "train.h5"]
+    shown = train[:3]
+    dim = int(meta["dim"])
+    fig, axes = plt.subplots(len(shown) + 1, 4, figsize=(14, 3.0 * (len(shown) + 1)), squeeze=False)
+    (lo0, hi0), (lo1, hi1) = meta["bounds"][0], meta["bounds"][-1]
+    for r, (path, g) in enumerate(shown):
+        with h5py.File(path, "r") as f:
+            pos = f[g]["position"][()]
+            pt = f[g]["particle_type"][()]
+            seed = f[g].attrs.get("seed", "?")
+        T = pos.shape[0]
+        for c, k in enumerate(np.linspace(0, T - 1, 4).round().astype(int)):
+            ax = axes[r, c]
+            x = pos[k]
+            fl = pt == 0
+            ax.scatter(x[~fl & (pt >= 0), 0], x[~fl & (pt >= 0), dim - 1], s=1, c="0.5")
+            sp = np.linalg.norm(pos[min(k + 1, T - 1)] - pos[max(k - 1, 0)], axis=1)[fl]
+            ax.scatter(x[fl, 0], x[fl, dim - 1], s=1, c=sp, cmap="viridis")
+            ax.set_xlim(lo0, hi0)
+            ax.set_ylim(lo1, hi1)
+            ax.set_aspect("equal")
+            ax.set_title(f"{g} (seed {seed}), frame {k}", fontsize=8)
+            ax.tick_params(labelsize=6)
+    vs, as_ = [], []
+    for path, g in train[:10]:
+        with h5py.File(path, "r") as f:
+            v, a = displacements(f[g]["position"][()], f[g]["particle_type"][()], meta["bounds"],
+                                 meta["periodic_boundary_conditions"])
+        vs.append(((v - np.array(meta["vel_mean"])) / np.array(meta["vel_std"])).reshape(-1, dim))
+        as_.append(((a - np.array(meta["acc_mean"])) / np.array(meta["acc_std"])).reshape(-1, dim))
+    V, A = np.concatenate(vs), np.concatenate(as_)
+    for c, (data, name) in enumerate(((V, "velocity"), (A, "acceleration"))):
+        for ax_i in range(dim):
+            ax = axes[-1, 2 * c + min(ax_i, 1)] if dim <= 2 else axes[-1, 2 * c + (0 if ax_i < 2 else 1)]
+            ax.hist(np.clip(data[:, ax_i], -8, 8), bins=80, histtype="step", label="xyz"[ax_i], log=True)
+            ax.set_title(f"normalised {name}", fontsize=8)
+            ax.legend(fontsize=6)
+            ax.tick_params(labelsize=6)
+    fig.suptitle(f"{root.name}: {', '.join(f'{s} {n} x {T} frames' for s, (n, T) in result['splits'].items())}",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(png, dpi=90)
+    plt.close(fig)
+    return png
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m torchsph.dataset.check", description=__doc__.splitlines()[0])
+    ap.add_argument("dir", type=Path, help="the dataset folder (holding metadata.json)")
+    ap.add_argument("--png", type=Path, default=None, help="where to draw the picture (default DIR/check.png)")
+    ap.add_argument("--no-png", action="store_true", help="draw no picture")
+    args = ap.parse_args(argv)
+    try:
+        res = check_dataset(args.dir)
+    except DatasetInvalid as err:
+        print(f"torchsph.dataset.check: invalid: {err}", file=sys.stderr)
+        return 1
+    except (OSError, KeyError, ValueError, TypeError) as err:
+        print(f"torchsph.dataset.check: error: {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}",
+              file=sys.stderr)
+        return 2
+    png = None
+    if not args.no_png:
+        png = draw(args.dir, res, args.png or args.dir / "check.png")
+    splits = ", ".join(f"{s} {n} x {T} frames" for s, (n, T) in res["splits"].items())
+    print(f"torchsph.dataset.check: ok: {args.dir} ({splits}, {res['meta']['num_particles_max']} particles)"
+          + (f"; picture {png}" if png else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,204 @@
+"""The files of a dataset folder (LagrangeBench v0.2.0 layout, plus torchsph's work files).
+
+    OUTPUT_DIR/
+      {2D|3D}_{CASE}_{N}_{num_frames}f_{recipe}/     the dataset folder (LagrangeBench takes the case
+        dataset.json                                  from the name's ``(?:2D|3D)_[A-Z]{3}``)
+        train.h5, valid.h5, test.h5, metadata.json [, force.py]      written by the merge
+        work/traj_{slot:05d}.h5                       one finished trajectory (``write_trajectory``)
+        work/failed_{slot:05d}_seed{seed}.json        a seed that blew up, and why
+
+A split file holds one group per trajectory, ``00000``, ``00001``, ... (in the split's order):
+
+    position       (T, N, dim)  float32, gzip    m
+    particle_type  (N,)         int32            FLUID 0, SOLID_WALL 1 (LagrangeBench numbering)
+    velocity       (T, N, dim)  float32, gzip    m/s (the solver's, not a difference of positions)
+    density        (T, N)       float32, gzip    kg/m^3
+    pressure       (T, N)       float32, gzip    Pa
+    time           (T,)         float64          s, t_k = k frame_dt exactly
+    max_speed      (T,)         float64          m/s, the largest fluid speed of the frame (a member's
+                                                 own diagnostic, also when it ran in a batch)
+    attributes: seed, slot, params (JSON of the drawn parameters), steps, wall_s
+
+A work file holds the same datasets uncompressed, and attributes slot, split, index, seed, params,
+replaced_seeds, steps, wall_s, batch_size, device, config_hash. Every file is written under a
+temporary name (``*.tmp-<host>-<pid>``) and renamed when complete, so a killed job leaves no partial
+file under a final name; temporary files are ignored and removed by the next run.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+WORK = "work"
+SPLIT_FILES = {"train": "train.h5", "valid": "valid.h5", "test": "test.h5"}
+DATASET_JSON = "dataset.json"
+METADATA = "metadata.json"
+FIELDS = ("position", "velocity", "density", "pressure")
+
+
+def folder_name(dim: int, case: str, n: int, num_frames: int, recipe: str) -> str:
+    return f"{dim}D_{case}_{n}_{num_frames}f_{recipe}"
+
+
+def work_path(root: Path, slot: int) -> Path:
+    return Path(root) / WORK / f"traj_{slot:05d}.h5"
+
+
+def failed_path(root: Path, slot: int, seed: int) -> Path:
+    return Path(root) / WORK / f"failed_{slot:05d}_seed{seed}.json"
+
+
+HOST = socket.gethostname().replace("-", "_")
+
+
+def tmp_name(path: Path) -> Path:
+    """``<name>.tmp-<host>-<pid>``: unique per process, also across the machines of a cluster."""
+    return path.with_name(f"{path.name}.tmp-{HOST}-{os.getpid()}")
+
+
+def atomic_json(path: Path, obj) -> None:
+    path = Path(path)
+    tmp = tmp_name(path)
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=False, default=str)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def remove_stale_temporaries(folder: Path) -> int:
+    """Delete this machine's ``*.tmp-<host>-<pid>`` files whose process is gone (a killed job's
+    leftovers); another machine's are left alone (they are never read: only final names are)."""
+    n = 0
+    for p in Path(folder).glob("*.tmp-*"):
+        try:
+            host, pid = p.name.rsplit(".tmp-", 1)[1].rsplit("-", 1)
+            pid = int(pid)
+        except ValueError:
+            continue
+        if host != HOST:
+            continue
+        try:
+            os.kill(pid, 0)
+            alive = pid != os.getpid()
+        except (ProcessLookupError, PermissionError):
+            alive = False
+        if not alive:
+            p.unlink(missing_ok=True)
+            n += 1
+    return n
+
+
+class TrajectoryWriter:
+    """Writes one trajectory frame by frame into a temporary file; ``commit`` renames it."""
+
+    def __init__(self, path: Path, num_frames: int, particle_type: np.ndarray, dim: int, attrs: dict):
+        self.path = Path(path)
+        self.tmp = tmp_name(self.path)
+        self.f = h5py.File(self.tmp, "w")
+        n = int(particle_type.shape[0])
+        self.fluid = np.asarray(particle_type) == 0
+        self.f.create_dataset("particle_type", data=particle_type.astype(np.int32))
+        self.d = {name: self.f.create_dataset(name, (num_frames, n, dim) if name in ("position", "velocity")
+                                              else (num_frames, n), dtype=np.float32) for name in FIELDS}
+        self.time = self.f.create_dataset("time", (num_frames,), dtype=np.float64)
+        self.max_speed = self.f.create_dataset("max_speed", (num_frames,), dtype=np.float64)
+        for k, v in attrs.items():
+            self.f.attrs[k] = v
+        self.frames = 0
+
+    def frame(self, k: int, t: float, pos, vel, rho, p) -> None:
+        self.d["position"][k] = pos
+        self.d["velocity"][k] = vel
+        self.d["density"][k] = rho
+        self.d["pressure"][k] = p
+        self.time[k] = t
+        self.max_speed[k] = float(np.sqrt((np.asarray(vel, np.float64) ** 2).sum(-1)[self.fluid].max()))
+        self.frames = k + 1
+
+    def commit(self, **attrs) -> Path:
+        for k, v in attrs.items():
+            self.f.attrs[k] = v
+        self.f.attrs["num_frames"] = self.frames
+        self.f.close()
+        with open(self.tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(self.tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        try:
+            self.f.close()
+        except Exception:  # pragma: no cover - already closed
+            pass
+        self.tmp.unlink(missing_ok=True)
+
+
+def read_attrs(path: Path) -> dict:
+    with h5py.File(path, "r") as f:
+        return {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
+
+
+def read_positions(path: Path, group: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(position (T, N, dim), particle_type (N,)) of a work file, or of ``group`` in a split file."""
+    with h5py.File(path, "r") as f:
+        g = f if group is None else f[group]
+        return g["position"][()], g["particle_type"][()]
+
+
+def write_split(path: Path, sources: list[Path], compression: int = 1) -> None:
+    """A split file from work files (group i = sources[i]), atomically."""
+    path = Path(path)
+    tmp = tmp_name(path)
+    try:
+        with h5py.File(tmp, "w") as out:
+            for i, src in enumerate(sources):
+                g = out.create_group(f"{i:05d}")
+                with h5py.File(src, "r") as f:
+                    for name in FIELDS:
+                        a = f[name][()]
+                        g.create_dataset(name, data=a, compression="gzip", compression_opts=compression,
+                                         chunks=(1,) + a.shape[1:], shuffle=True)
+                    g.create_dataset("particle_type", data=f["particle_type"][()].astype(np.int32))
+                    for name in ("time", "max_speed"):
+                        if name in f:
+                            g.create_dataset(name, data=f[name][()])
+                    for k in ("seed", "slot", "params", "steps", "wall_s", "replaced_seeds"):
+                        if k in f.attrs:
+                            g.attrs[k] = f.attrs[k]
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+FORCE_PY = '''"""External force per unit mass on a particle at r: gravity, {g} m/s^2 along -{axis}, in the
+dataset's units (m per frame^2, frames {frame_dt} s apart: g frame_dt^2 = {g_frame}), the units of
+the accelerations a model learns (differences of displacements per frame).
+
+LagrangeBench imports this file for cases with gravity (``force_fn(r)``, r: one particle's position
+(dim,), returning (dim,)); torchsph's loader reads it too. jax.numpy where installed, else numpy.
+"""
+try:
+    import jax.numpy as np
+except ImportError:  # pragma: no cover - without JAX
+    import numpy as np
+
+
+def force_fn(r):
+    return np.array({vector})
+'''
+
+
+def force_py(dim: int, g: float, frame_dt: float) -> str:
+    """force.py of a case with gravity g (m/s^2) along -(last axis), in m per frame^2."""
+    vec = [0.0] * dim
+    vec[-1] = -float(g) * float(frame_dt) ** 2
+    return FORCE_PY.format(g=g, axis="xyz"[dim - 1], frame_dt=frame_dt, g_frame=repr(-vec[-1]), vector=repr(vec))

@@ -1,0 +1,79 @@
+"""Normalisation statistics of a dataset, as LagrangeBench defines them.
+
+For one trajectory, positions x (T, N, d) and particle types (N,), over FLUID particles only:
+
+    v_t = x_{t+1} - x_t          (T-1, N_f, d)   displacement per stored frame (not divided by dt;
+                                                 on periodic axes the minimum image, v - L round(v / L))
+    a_t = v_{t+1} - v_t          (T-2, N_f, d)
+
+Per axis, the dataset means are the averages of the per-trajectory means over all trajectories of
+all splits: mean_v = (1/M) sum_m <v>_m. The standard deviations come from a second pass about
+those global means: std_v = sqrt((1/M) sum_m <(v - mean_v)^2>_m) (the pooled variance when every
+trajectory has as many samples, which holds within a torchsph dataset); a std below 1e-7 is set
+to 1 (an axis without motion is not scaled).
+"""
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+
+FLUID = 0
+STD_FLOOR = 1e-7
+
+
+def displacements(pos: np.ndarray, ptype: np.ndarray, bounds=None, periodic=None) -> tuple[np.ndarray, np.ndarray]:
+    """(vel (T-1, N_f, d), acc (T-2, N_f, d)) float64 of one trajectory (see the module docstring)."""
+    x = np.asarray(pos, dtype=np.float64)[:, np.asarray(ptype) == FLUID]
+    v = np.diff(x, axis=0)
+    if periodic is not None and any(periodic):
+        L = np.array([hi - lo for lo, hi in bounds], dtype=np.float64)
+        per = np.asarray(periodic, dtype=bool)
+        v[..., per] -= L[per] * np.round(v[..., per] / L[per])
+    return v, np.diff(v, axis=0)
+
+
+def _means(arr: np.ndarray) -> np.ndarray:
+    return arr.reshape(-1, arr.shape[-1]).mean(0)
+
+
+def statistics(trajectories: Iterable, bounds=None, periodic=None, reopen=None) -> dict[str, list[float]]:
+    """vel_mean, vel_std, acc_mean, acc_std (lists of d floats) of ``trajectories``.
+
+    ``trajectories``: a sequence of (pos, ptype) pairs, or of keys that ``reopen(key)`` turns into
+    such pairs (two passes read each trajectory twice; nothing is held in memory between them)."""
+    items = list(trajectories)
+    load = reopen if reopen is not None else (lambda it: it)
+    if not items:
+        raise ValueError("no trajectories to compute statistics from")
+    vm, am = [], []
+    for it in items:
+        v, a = displacements(*load(it), bounds=bounds, periodic=periodic)
+        vm.append(_means(v))
+        am.append(_means(a))
+    vel_mean, acc_mean = np.mean(vm, 0), np.mean(am, 0)
+    vs, as_ = [], []
+    for it in items:
+        v, a = displacements(*load(it), bounds=bounds, periodic=periodic)
+        vs.append(_means((v - vel_mean) ** 2))
+        as_.append(_means((a - acc_mean) ** 2))
+    vel_std, acc_std = np.sqrt(np.mean(vs, 0)), np.sqrt(np.mean(as_, 0))
+    vel_std = np.where(vel_std < STD_FLOOR, 1.0, vel_std)
+    acc_std = np.where(acc_std < STD_FLOOR, 1.0, acc_std)
+    return {"vel_mean": vel_mean.tolist(), "vel_std": vel_std.tolist(),
+            "acc_mean": acc_mean.tolist(), "acc_std": acc_std.tolist()}
+
+
+def compare(found: dict, expected: dict, rtol: float = 1e-4, atol_scale: float = 1e-6) -> str | None:
+    """None when every statistic agrees, else a one-line description of the first that differs.
+    Means are compared against their std scale (atol = atol_scale * std), stds relatively."""
+    for key in ("vel_mean", "vel_std", "acc_mean", "acc_std"):
+        a = np.asarray(found[key], float)
+        b = np.asarray(expected.get(key, []), float)
+        if a.shape != b.shape:
+            return f"{key} has {b.size} components in metadata.json, the data have {a.size}"
+        scale = np.asarray(expected.get(key.replace("mean", "std"), np.ones_like(b)), float)
+        tol = atol_scale * np.abs(scale) + rtol * np.abs(b)
+        if not (np.abs(a - b) <= tol).all():
+            return f"{key} in metadata.json is {b.tolist()}, the data give {a.tolist()}"
+    return None
