@@ -1,0 +1,168 @@
+"""Training the GNS with Lightning: the ``LightningModule`` (model, noise, pushforward, loss,
+optimiser) apart from the data (torchsph.surrogate.data) and the rollouts / metrics.
+
+One training step (batch of windows (B, N, I + 1 + E, dim) drawn for optimiser step s):
+  1. random-walk noise (features.random_walk_noise, std ``noise_std``) on every non-kinematic
+     particle, from a generator seeded by (seed, s);
+  2. pushforward (Brandstetter et al. 2022, LagrangeBench's schedule): u unrolls drawn with the
+     relative probabilities ``pushforward_probs`` among the ``pushforward_unrolls`` whose start step
+     ``pushforward_steps`` is below s; the model is run u times without gradient from the noisy
+     inputs, kinematic particles following the (noisy) window;
+  3. loss = sum over non-kinematic particles of |a_hat_pred - a_hat_target|^2 (summed over axes) /
+     their number, a_hat_target the normalised acceleration of frames I - 2 + u .. I + u of the
+     noisy window (its last input velocity carries the noise, its later frames the same offset, so
+     the target corrects the perturbation).
+Optimiser: AdamW (weight decay 1e-8), lr = max(lr_final, lr x rate^(s / decay_steps)) per step.
+A graph that overflows (flag checked once per step, after the forward is queued) grows and the
+step is redone: never a truncated neighbour list.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, is_dataclass
+from typing import Optional
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+
+from .data import kinematic_mask, load_info
+from .features import Normalization, domain_of, num_node_features, random_walk_noise, target_acceleration
+from .graph import RadiusGraph, default_backend
+from .metrics import mse_per_step
+from .model import GNS, GNSConfig
+from .simulator import Simulator, rollout
+
+
+def _plain(x):
+    if is_dataclass(x):
+        return asdict(x)
+    try:
+        from omegaconf import OmegaConf
+
+        if OmegaConf.is_config(x):
+            return OmegaConf.to_container(x, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    return dict(x)
+
+
+def default_noise_std(case: Optional[str]) -> float:
+    """LagrangeBench's noise std: 1e-3 for the dam break, 3e-4 for the other cases."""
+    return 1e-3 if case == "DAM" else 3e-4
+
+
+class GNSModule(pl.LightningModule):
+    """GNS + training recipe for one dataset. Hyper-parameters (saved in every checkpoint):
+    model, train, optim, eval, graph (dicts of the config groups), dataset (folder), fingerprint
+    (of its metadata: a checkpoint only rolls out on the dataset it was trained for), compile."""
+
+    def __init__(self, model: dict, train: dict, optim: dict, eval: dict, graph: dict, dataset: str,
+                 fingerprint: Optional[str] = None, compile: bool = False):
+        super().__init__()
+        model, train, optim, eval, graph = map(_plain, (model, train, optim, eval, graph))
+        self.info = load_info(dataset)
+        fingerprint = fingerprint or self.info.fingerprint()
+        self.save_hyperparameters({"model": model, "train": train, "optim": optim, "eval": eval, "graph": graph,
+                                   "dataset": str(dataset), "fingerprint": fingerprint, "compile": bool(compile)})
+        self.model_cfg = GNSConfig(**model)
+        self.I = self.model_cfg.input_seq_length
+        noise = train.get("noise_std")
+        self.noise_std = float(default_noise_std(self.info.case) if noise is None else noise)
+        self.domain = domain_of(self.info)
+        self.norm_cpu = Normalization.from_metadata(self.info.metadata, self.noise_std)
+        dim = self.info.dim
+        self.model = GNS(num_node_features(self.info, self.I), dim + 1, dim, self.model_cfg)
+        self._sim: Optional[Simulator] = None
+        self._val: list[torch.Tensor] = []
+
+    # -- the learned step, on the module's device ----------------------------------------------
+    def simulator(self, device) -> Simulator:
+        device = torch.device(device)
+        if self._sim is None or self._sim.norm.acc_std.device != device:
+            g = self.hparams.graph
+            backend = default_backend(device) if g.get("backend", "auto") == "auto" else g["backend"]
+            graph = RadiusGraph(self.domain, self.info.radius, backend, float(g.get("safety", 2.0)))
+            fn = self.model
+            if self.hparams.compile:
+                fn = torch.compile(self.model, dynamic=False)
+            self._sim = Simulator(fn, self.info, self.norm_cpu.to(device), graph, self.domain, self.I)
+        return self._sim
+
+    # -- training ---------------------------------------------------------------------------
+    def unrolls_at(self, step: int) -> int:
+        t = self.hparams.train
+        steps = t["pushforward_steps"]
+        k = max(1, sum(step > s for s in steps))
+        p = np.asarray(t["pushforward_probs"][:k], dtype=np.float64)
+        rng = np.random.default_rng([int(t.get("seed", 0)), int(step), 7])
+        return int(t["pushforward_unrolls"][int(rng.choice(k, p=p / p.sum()))])
+
+    def _generator(self, device, step: int) -> torch.Generator:
+        g = torch.Generator(device=device)
+        g.manual_seed(int(self.hparams.train.get("seed", 0)) * 1_000_003 + int(step) + 1)
+        return g
+
+    def training_loss(self, batch: dict, step: int) -> torch.Tensor:
+        """The loss of one batch at optimiser step ``step`` (see the module docstring)."""
+        pos = batch["position"].float()
+        ptype = batch["particle_type"].long()
+        B, N, L, dim = pos.shape
+        sim = self.simulator(pos.device)
+        u = min(self.unrolls_at(step), L - self.I - 1)
+        noise = random_walk_noise(pos.reshape(B * N, L, dim), ptype.reshape(-1), self.I, self.noise_std,
+                                  self._generator(pos.device, step)).reshape(B, N, L, dim)
+        noisy = self.domain.wrap((pos + noise).reshape(-1, dim)).reshape(B, N, L, dim)
+        for _attempt in range(5):
+            cur = noisy[:, :, :self.I]
+            overflow = torch.zeros((), dtype=torch.bool, device=pos.device)
+            with torch.no_grad():
+                for k in range(u):
+                    nxt, ov = sim.step(cur, ptype, noisy[:, :, self.I + k])
+                    overflow = overflow | ov
+                    cur = torch.cat([cur[:, :, 1:], nxt[:, :, None]], 2)
+            acc, g = sim.accelerations(cur, ptype)
+            three = noisy[:, :, self.I - 2 + u:self.I + 1 + u].reshape(B * N, 3, dim)
+            target = target_acceleration(three, sim.norm, self.domain)
+            live = (~kinematic_mask(ptype)).reshape(-1).to(acc.dtype)
+            loss = (((acc - target) ** 2).sum(-1) * live).sum() / live.sum().clamp(min=1.0)
+            if not bool(overflow | g.overflow):  # the one host sync of a step
+                return loss
+            sim.graph.enlarge(2)
+        raise RuntimeError("the radius graph still overflows after 4 enlargements")
+
+    def training_step(self, batch, batch_idx):
+        step = int(batch["step"]) if "step" in batch else int(self.global_step)
+        loss = self.training_loss(batch, step)
+        self.log("train/loss", loss, prog_bar=True, on_step=True, batch_size=batch["position"].shape[0])
+        return loss
+
+    def configure_optimizers(self):
+        o = self.hparams.optim
+        opt = torch.optim.AdamW(self.model.parameters(), lr=float(o["lr"]), weight_decay=float(o["weight_decay"]))
+        lr0, floor = float(o["lr"]), float(o["lr_final"])
+        rate, every = float(o["lr_decay_rate"]), float(o["lr_decay_steps"])
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: max(floor / lr0, rate ** (s / every)))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
+
+    # -- validation rollouts -------------------------------------------------------------------
+    def validation_step(self, batch, batch_idx):
+        steps = int(self.hparams.eval["rollout_steps"])
+        pos = batch["position"].float()
+        ptype = batch["particle_type"].long()
+        pred = rollout(self.simulator(pos.device), pos, ptype, steps)
+        true = pos[:, :, self.I:self.I + steps].permute(0, 2, 1, 3)
+        self._val.append(mse_per_step(pred, true, self.domain).mean(0))
+
+    def on_validation_epoch_end(self):
+        if not self._val:
+            return
+        per = torch.stack(self._val).mean(0).float()
+        self._val.clear()
+        n = per.shape[0]
+        for k in (5, 20):  # MSE-k only where the rollouts reach step k
+            if n >= k:
+                self.log(f"val/mse{k}", per[:k].mean(), sync_dist=True)
+        self.log("val/mse_rollout", per.mean(), sync_dist=True)
+
+
+__all__ = ["GNSModule", "default_noise_std"]
