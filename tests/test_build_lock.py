@@ -10,11 +10,11 @@ import warnings
 
 import pytest
 
-from torchsph.cuda_ext import build_directory, build_lock
+from torchsph.extensions import INTERACTIONS, NEIGHBORS, build_directory, build_lock
 
 HOLD = """
 import sys, time, pathlib
-from torchsph.cuda_ext import build_lock
+from torchsph.extensions import build_lock
 with build_lock(pathlib.Path(sys.argv[1])):
     print("held", flush=True)
     time.sleep(600)
@@ -31,7 +31,7 @@ def _holder(bdir):
 def test_stale_torch_lock_is_removed_and_the_cached_extensions_load():
     """A ``lock`` file left in the build directory (what a killed torch JIT build leaves, and what
     makes torch.utils.cpp_extension.load wait forever) is removed, and both CPU extensions load."""
-    bdirs = [build_directory(cpu_only=True, name=n) for n in ("torchsph_neighbors_cpu", "torchsph_interactions_cpu")]
+    bdirs = [build_directory(ext, cuda=False) for ext in (NEIGHBORS, INTERACTIONS)]
     code = ("import warnings, sys\nwarnings.simplefilter('always')\n"
             "from torchsph import cuda_ext, fused\n"
             "with warnings.catch_warnings(record=True) as w:\n"

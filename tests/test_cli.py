@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from support import run_cli
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = ["scene.H_over_dx=6", "scene.t_end=0.005", "output.progress=false", "output.plots=false"]
@@ -18,18 +19,7 @@ SMALL = ["scene.H_over_dx=6", "scene.t_end=0.005", "output.progress=false", "out
 
 def cli(args, monkeypatch, capsys, tmp_path):
     """Run the app in-process; (exit status, stderr)."""
-    from torchsph.__main__ import main
-
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
-    monkeypatch.setattr(sys, "argv", ["torchsph", *args])
-    code = 0
-    try:
-        main()
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
-    err = capsys.readouterr().err
-    os.environ.pop("HYDRA_FULL_ERROR", None)
+    code, _, err = run_cli(args, monkeypatch, capsys, tmp_path)
     return code, err
 
 
@@ -54,7 +44,8 @@ def bad_files(tmp_path_factory):
     # a truncated torchsph checkpoint: a real one cut in half
     from torchsph import checkpoint as ckpt
     from torchsph.app import build_scene, compose
-    from torchsph.runner import Runner, Solver
+    from torchsph.runner import Runner
+    from torchsph.solver import Solver
 
     cfg = compose(SMALL)
     solver = Solver(build_scene(cfg), cfg.solver)

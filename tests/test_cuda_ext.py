@@ -1,20 +1,23 @@
 """The neighbour extension (torchsph.cuda_ext) against the pure-torch backend.
 
-Runs on the CPU build of the kernel code (the .cu compiled as C++: the "cpp" backend, default on
-CPUs) always, and on the "cuda" backend where a CUDA device exists. TORCHSPH_TEST_CPU_EXT=0 skips
-the CPU build (it needs a C++ compiler and ~30 s to build).
+Runs on the CPU-only build of the op (the "cpp" backend, default on CPUs; the kernels'
+per-particle code of csrc/neighbors.h compiled as C++) always, and on the "cuda" backend where a
+CUDA device exists. TORCHSPH_TEST_CPU_EXT=0 skips the CPU build (it needs a C++ compiler and ~30 s
+to build).
 """
 from __future__ import annotations
 
 import itertools
 import math
 import os
+import shutil
+import subprocess
 
 import pytest
 import torch
 
 from torchsph.domain import Domain
-from torchsph.neighbors import NeighborList, NeighborSearch, register_backend
+from torchsph.neighbors import NeighborList, NeighborSearch
 
 HAS_CUDA = torch.cuda.is_available() and torch.version.cuda is not None
 CPU_EXT = os.environ.get("TORCHSPH_TEST_CPU_EXT", "1") != "0"
@@ -37,9 +40,8 @@ def target(request):
     if request.param == "cuda":
         cuda_ext.register()
         return "cuda", torch.device("cuda")
-    cuda_ext.load(cpu_only=True)
-    register_backend("cuda_cpu_kernel", cuda_ext._cpu_kernel_backend)
-    return "cuda_cpu_kernel", torch.device("cpu")
+    cuda_ext.register_cpp()
+    return "cpp", torch.device("cpu")
 
 
 # --------------------------------------------------------------------------------- inputs
@@ -196,6 +198,28 @@ def test_torch_compile_traces_the_op(target):
         assert torch.equal(a, b)
 
 
+def test_wrapper_profiler_label_and_compiled_call(target):
+    """cuda_ext.cell_list labels the op call for the profiler in eager code, and traces under
+    torch.compile(fullgraph=True) (the label is left out there) with the eager results."""
+    from torchsph import cuda_ext
+
+    name, device = target
+    dom, pos, cutoff = inputs("random", 2, True, torch.float32, device, 5)
+    s = NeighborSearch(dom, cutoff, backend=name)
+    nb = s.allocate(pos)
+    op = cuda_ext.load(cpu_only=device.type == "cpu")
+
+    def call(p):
+        return cuda_ext.cell_list(p, s.grid, dom.length, cutoff, nb.max_neighbors, nb.cell_capacity, op=op)
+
+    with torch.profiler.profile() as prof:
+        ref = call(pos)
+    assert any(e.key == "torchsph.neighbors.cell_list" for e in prof.key_averages())
+    got = torch.compile(call, fullgraph=True)(pos)
+    for a, b in zip(got, ref):
+        assert torch.equal(a, b)
+
+
 def test_rejects_cpu_positions_on_cuda_backend():
     if not HAS_CUDA:
         pytest.skip("needs CUDA")
@@ -213,10 +237,11 @@ PATH_CASES = list(itertools.product(("random", "clustered", "lattice"), (2, 3), 
 @pytest.mark.skipif(not CPU_EXT, reason="CPU build of the kernels disabled")
 @pytest.mark.parametrize("kind,dim,periodic,hash_kind", PATH_CASES,
                          ids=[f"{k}-{d}d-{'per' if p else 'wall'}-{h}" for k, d, p, h in PATH_CASES])
-def test_cpu_paths_bit_identical(monkeypatch, kind, dim, periodic, hash_kind):
-    """The CPU op's fast path (counting sort, per-cell stencils) and its at::sort fallback give
-    exactly the outputs of the serial mirror of the CUDA pipeline (shared finish_sort_one and
-    neighbor_row): same order, same rows in the same slot order, same counts and flags."""
+def test_cpu_methods_bit_identical(kind, dim, periodic, hash_kind):
+    """The CPU op's default path (counting sort, per-cell stencils) and method="sort" (at::sort in
+    place of the counting sort) give exactly the outputs of method="mirror", the serial mirror of
+    the CUDA pipeline (the kernels' finish_sort_one and neighbor_row): same order, same rows in the
+    same slot order, same counts and flags."""
     from torchsph import cuda_ext
 
     op = cuda_ext.load(cpu_only=True)
@@ -224,13 +249,60 @@ def test_cpu_paths_bit_identical(monkeypatch, kind, dim, periodic, hash_kind):
     s = NeighborSearch(dom, cutoff, backend="torch", hash=hash_kind)
     full = s.allocate(pos)
     for K, S in ((full.max_neighbors, full.cell_capacity), (3, full.cell_capacity), (full.max_neighbors, 1)):
-        monkeypatch.setenv("TORCHSPH_NBR_CPU_PATH", "kernels")
-        ref = cuda_ext.cell_list(pos, s.grid, dom.length, cutoff, K, S, op=op)
-        monkeypatch.delenv("TORCHSPH_NBR_CPU_PATH")
-        fast = cuda_ext.cell_list(pos, s.grid, dom.length, cutoff, K, S, op=op)
-        monkeypatch.setenv("TORCHSPH_NBR_CPU_SORT", "stable_sort")
-        fallback = cuda_ext.cell_list(pos, s.grid, dom.length, cutoff, K, S, op=op)
-        monkeypatch.delenv("TORCHSPH_NBR_CPU_SORT")
-        for got in (fast, fallback):
+        ref = cuda_ext.cell_list(pos, s.grid, dom.length, cutoff, K, S, op=op, method="mirror")
+        for method in ("auto", "sort"):
+            got = cuda_ext.cell_list(pos, s.grid, dom.length, cutoff, K, S, op=op, method=method)
             for a, b in zip(ref, got):
-                assert a.dtype == b.dtype and torch.equal(a, b)
+                assert a.dtype == b.dtype and torch.equal(a, b), method
+
+
+@pytest.mark.skipif(not CPU_EXT, reason="CPU build of the kernels disabled")
+def test_method_is_checked():
+    """A search's method must be one its backend has (before any work), and the op itself rejects
+    an unknown one with a message naming the choices."""
+    from torchsph import cuda_ext
+
+    dom = make_domain(2, False)
+    with pytest.raises(ValueError, match="methods auto, sort, mirror"):
+        NeighborSearch(dom, 0.05, backend="cpp", method="staged")
+    with pytest.raises(ValueError, match="methods auto"):
+        NeighborSearch(dom, 0.05, backend="torch", method="sort")
+    s = NeighborSearch(dom, 0.05, backend="cpp", method="mirror")
+    assert s.update(torch.rand(50, 2), NeighborList(None, None, None, None, 8, 4)).idx.shape == (50, 8)
+    with pytest.raises(RuntimeError, match="auto, sort or mirror"):
+        cuda_ext.cell_list(torch.rand(50, 2), s.grid, dom.length, 0.05, 8, 4, op=cuda_ext.load(cpu_only=True),
+                           method="staged")
+
+
+KEY_WIDTH = r"""
+#include <cstdio>
+#include "neighbors.h"
+using namespace torchsph_nbr;
+int main() {
+  // a linear 2D grid of 2^16 x 2^15 cells: 2^31 hashes, the last one 2^31 - 1 = INT32_MAX
+  Grid<double> g{};
+  g.shape[0] = int64_t(1) << 16;
+  g.shape[1] = int64_t(1) << 15;
+  const int64_t last[2] = {g.shape[0] - 1, g.shape[1] - 1};
+  const uint64_t h = cell_hash<double, 2>(last, g);
+  const int64_t n = g.shape[0] * g.shape[1];
+  std::printf("%llu %d %d %d\n", (unsigned long long)h, (int)wide_keys(n), (int)wide_keys(n + 1),
+              (int)(static_cast<int32_t>(static_cast<uint32_t>(h)) >= 0));
+  return 0;
+}
+"""
+
+
+@pytest.mark.skipif(shutil.which("c++") is None, reason="needs a C++ compiler")
+def test_key_width_threshold(tmp_path):
+    """The one key-width threshold of both builds (csrc/neighbors.h): 32-bit keys while every key
+    fits a non-negative int32 (the dtype of the key tensors), i.e. up to 2^31 hashes; 64-bit keys
+    beyond. Checked on the shared header itself, compiled alone: the last cell of a 2^31-cell grid
+    hashes to 2^31 - 1, which an int32 holds as a non-negative number."""
+    from torchsph.extensions import CSRC
+
+    (tmp_path / "t.cpp").write_text(KEY_WIDTH)
+    subprocess.run(["c++", "-std=c++17", "-O0", f"-I{CSRC}", str(tmp_path / "t.cpp"), "-o", str(tmp_path / "t")],
+                   check=True, capture_output=True, timeout=120)
+    out = subprocess.run([str(tmp_path / "t")], check=True, capture_output=True, text=True).stdout.split()
+    assert out == [str(2**31 - 1), "0", "1", "1"]

@@ -29,7 +29,7 @@ def test_tait_tension_cut_off_and_density_floor():
     """p_min clips the pressure (no tension below it), leaves compression alone; rho_min is the
     floor that Solver.apply_eos puts on the evolved density."""
     from torchsph.app import build_scene, compose
-    from torchsph.runner import Solver
+    from torchsph.solver import Solver
 
     eos = Tait(rho0=1000.0, c0=50.0, p_min=0.0)
     rho = torch.tensor([980.0, 1000.0, 1010.0], dtype=torch.float64)

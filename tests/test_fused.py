@@ -9,17 +9,18 @@ from omegaconf import OmegaConf
 
 from torchsph.app import build_scene, compose
 from torchsph.fused import FusedWCSPH, UnsupportedScene, load
-from torchsph.runner import Runner, Solver
+from torchsph.runner import Runner
+from torchsph.solver import Solver
 from torchsph.terms import ArtificialViscosity, Continuity, DensityDiffusion, PressureGradient
 
 TOL = {torch.float64: 1e-12, torch.float32: 2e-5}
 
 
 def _solver(ov, mode, dtype=torch.float64, kernel="wendland_c2", scene=None, **over):
-    cfg = compose(ov)
+    cfg = compose(list(ov) + [f"solver.kernel={kernel}"])
     scene = build_scene(cfg) if scene is None else scene
     sc = OmegaConf.to_object(cfg.solver)
-    sc.interactions, sc.kernel = mode, kernel
+    sc.interactions = mode
     sc.compile = over.pop("compile", False)
     for k, v in over.items():
         setattr(sc, k, v)
@@ -44,8 +45,8 @@ def _rel(x, y):
 def _compare(pa, fu, dtype, seed=0):
     s, nb = _perturbed(pa, seed)
     t = torch.zeros((), dtype=torch.float64)
-    sa, ra = pa._rhs(s, t, nb)
-    sb, rb = fu._rhs(s, t, nb)
+    sa, ra = pa.rhs(s, t, nb)
+    sb, rb = fu.rhs(s, t, nb)
     assert _rel(sb.p, sa.p) <= TOL[dtype]
     assert _rel(sb.rho, sa.rho) <= TOL[dtype]
     fl = s.ptype == 0  # wall rows: zero rates in the fused kernel (walls are fixed; never used)
@@ -64,7 +65,7 @@ def _check_flag(ov_on, ov_off, flag, dtype, field, min_change):
     off = _solver(ov_off, "fused", dtype)
     s, nb = _perturbed(off)
     t = torch.zeros((), dtype=torch.float64)
-    assert _rel(getattr(off._rhs(s, t, nb)[1], field), getattr(fu._rhs(s, t, nb)[1], field)) > min_change
+    assert _rel(getattr(off.rhs(s, t, nb)[1], field), getattr(fu.rhs(s, t, nb)[1], field)) > min_change
 
 
 @pytest.mark.parametrize("ov", [["scene.H_over_dx=10"], ["scene=hydrostatic", "scene.resolution=8"],
@@ -156,6 +157,34 @@ def test_bad_inputs_raise():
                         7, f.h, f.flags, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, [0.0, 0.0])
 
 
+def test_threads_per_row_is_an_argument_checked_on_both_sides():
+    """threads_per_row (the CUDA kernels' threads per neighbour row) travels as an op argument:
+    the CPU build walks each row whole, so any valid value gives the same rates; invalid values
+    are refused by FusedWCSPH and by the op."""
+    sol = _solver(["scene.H_over_dx=6"], "fused")
+    s, nb = _perturbed(sol)
+    t = torch.zeros((), dtype=torch.float64)
+    ref = sol.rhs(s, t, nb)[1]
+    sol.fused = dataclasses.replace(sol.fused, threads_per_row=4)
+    got = sol.rhs(s, t, nb)[1]
+    assert torch.equal(got.dv_dt, ref.dv_dt) and torch.equal(got.drho_dt, ref.drho_dt)
+    with pytest.raises(ValueError, match="threads_per_row"):
+        FusedWCSPH.from_scene(sol.scene, "wendland_c2", sol.h, threads_per_row=3)
+    f, ops = sol.fused, load(cuda=False)
+    with pytest.raises(RuntimeError, match="threads_per_row"):
+        ops.wcsph_rates(s.pos, s.vel, s.rho, s.p, s.cs, s.m, s.ptype, nb.idx, list(f.box), list(f.periodic),
+                        f.kernel, f.h, f.flags, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, [0.0, 0.0], 3)
+
+
+def test_profiler_label_on_the_fused_call():
+    sol = _solver(["scene.H_over_dx=6"], "fused")
+    s, nb = _perturbed(sol)
+    with torch.profiler.profile() as prof:
+        sol.fused(s, nb, load(cuda=False), torch.zeros((), dtype=torch.float64))
+    keys = {e.key for e in prof.key_averages()}
+    assert "torchsph.interactions.fused" in keys and "torchsph_cpu::wcsph_rates" in keys
+
+
 def test_auto_picks_the_cpp_neighbour_backend_on_cpus():
     sol = _solver(["scene.H_over_dx=8"], "auto")
     assert sol.backend == "cpp" and sol.interactions == "fused"
@@ -185,7 +214,7 @@ def test_startup_damping_matches_pair_path_and_fades_out(t_star):
     tscale = math.sqrt(1.0 / 9.81)
     t = torch.tensor(t_star * tscale, dtype=torch.float64)
     fl = s.ptype == 0
-    ra, rb, r0 = pa._rhs(s, t, nb)[1], fu._rhs(s, t, nb)[1], off._rhs(s, t, nb)[1]
+    ra, rb, r0 = pa.rhs(s, t, nb)[1], fu.rhs(s, t, nb)[1], off.rhs(s, t, nb)[1]
     assert _rel(rb.dv_dt[fl], ra.dv_dt[fl]) <= TOL[torch.float64]
     xi = 3.0 / tscale * 0.5 * (1.0 + math.cos(math.pi * min(t_star / 2.0, 1.0)))
     expected = r0.dv_dt - xi * s.vel

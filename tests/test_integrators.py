@@ -97,3 +97,27 @@ def test_blend_keeps_unchanged_fields_exactly_in_float32():
     assert torch.allclose(out.rho.double(), rho.double() + 2.0 / 3.0 * 0.01, atol=1.3e-4)  # one ulp of 1000
     with pytest.raises(ValueError):
         blend(s, b, 0.5, 0.6)
+
+
+def test_stage_update_moves_fluid_only_and_applies_the_eos():
+    """advance: s + dt L on fluid particles (a wall keeps its fields), then p and c from the EOS;
+    apply_eos clamps the density to the EOS's floor first."""
+    from torchsph.eos import Tait
+    from torchsph.integrators import advance, apply_eos
+    from torchsph.state import FLUID, SOLID_WALL
+
+    f64 = dict(dtype=torch.float64)
+    eos = Tait(rho0=1000.0, c0=10.0, rho_min=990.0)
+    s = ParticleState(pos=torch.tensor([[0.0, 0.0], [1.0, 0.0]], **f64), vel=torch.tensor([[1.0, 2.0], [3.0, 4.0]], **f64),
+                      rho=torch.full((2,), 1000.0, **f64), p=torch.zeros(2, **f64), cs=torch.full((2,), 10.0, **f64),
+                      m=torch.ones(2, **f64), ptype=torch.tensor([FLUID, SOLID_WALL], dtype=torch.int8),
+                      pid=torch.arange(2))
+    r = Rates(drho_dt=torch.tensor([5.0, 5.0], **f64), dv_dt=torch.tensor([[0.0, -10.0], [1.0, 1.0]], **f64))
+    dt = torch.tensor(0.1, **f64)
+    n = advance(s, r, dt, eos)
+    assert n.pos.tolist() == [[0.1, 0.2], [1.0, 0.0]] and n.vel.tolist() == [[1.0, 1.0], [3.0, 4.0]]
+    assert n.rho.tolist() == [1000.5, 1000.0]
+    torch.testing.assert_close(n.p, eos.pressure(n.rho))
+    torch.testing.assert_close(n.cs, eos.sound_speed(n.rho))
+    low = apply_eos(s.replace(rho=torch.tensor([900.0, 1001.0], **f64)), eos)
+    assert low.rho.tolist() == [990.0, 1001.0] and float(low.p[0]) == pytest.approx(float(eos.pressure(low.rho)[0]))

@@ -108,3 +108,19 @@ def test_cell_coords_round_like_a_true_division_at_cell_faces(device, dtype):
     c = grid.cell_coords(pos).cpu().numpy()
     assert (c[:, 0] == expect.clip(0, grid.shape[0] - 1)).all()
     assert (c[:, 1] == expect[::-1].clip(0, grid.shape[1] - 1)).all()
+
+
+def test_neighbors_and_the_op_wrapper_import_one_way():
+    """torchsph.cuda_ext (the compiled op's wrapper) imports nothing from torchsph.neighbors, and
+    neighbors imports cuda_ext only when a compiled backend is asked for (one-way, no cycle)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, torchsph.cuda_ext\n"
+            "assert 'torchsph.neighbors' not in sys.modules, 'cuda_ext imported neighbors'\n"
+            "import torchsph.neighbors\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    code = "import sys, torchsph.neighbors\nassert 'torchsph.cuda_ext' not in sys.modules\n"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr

@@ -1,6 +1,6 @@
 """The fast paths agree with the reference (eager) path, on the CPU.
 
-The CUDA-graph path needs a GPU: scripts/gpu_checks.py checks it there against the CPU.
+The CUDA-graph path needs a GPU: tests/gpu/gpu_checks.py checks it there against the CPU.
 """
 from __future__ import annotations
 
@@ -8,8 +8,12 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
+from support import replay_graphs_by_direct_calls
 from torchsph.app import build_scene, compose
-from torchsph.runner import Runner, Solver, resolve_compile, resolve_compile_scope, resolve_cuda_graphs
+from torchsph.execution import resolve_compile, resolve_compile_scope, resolve_cuda_graphs
+from torchsph.graphs import GraphExecutor
+from torchsph.runner import Runner
+from torchsph.solver import Solver
 
 
 def _solver(**over):
@@ -24,13 +28,6 @@ def _run(sol, steps=6):
     r = Runner(sol, max_steps=steps).start()
     r.advance_to(1e9)
     return r
-
-
-def _graphs_without_capture(monkeypatch):
-    """The CUDA-graph path on a CPU: each 'graph' replays by calling its body directly."""
-    from torchsph import runner as R
-
-    R.replay_graphs_by_direct_calls(monkeypatch.setattr)
 
 
 def test_compiled_step_matches_eager():
@@ -96,7 +93,7 @@ def test_compile_scope_auto_compiles_the_whole_step_only_for_graphs_on_fused_ker
 def test_graph_buffer_bookkeeping_matches_eager(monkeypatch):
     """The CUDA-graph path's static buffers, packing, copies in/out and rebuild handling, with the
     capture replaced by direct calls (runs on a CPU): bit-identical to the eager path."""
-    _graphs_without_capture(monkeypatch)
+    replay_graphs_by_direct_calls(monkeypatch)
     out = []
     for graphs in (False, True):
         sol = _solver(compile=False, skin=0.5, rebuild_every=3)
@@ -115,7 +112,7 @@ def test_whole_step_compile_of_graph_bodies_matches_eager(monkeypatch):
     reorder; step: dt, RK stages, checks, packing into the static buffers). Run here with the
     capture replaced by direct calls of the compiled bodies: the same steps as the eager path, to
     round-off (float64)."""
-    _graphs_without_capture(monkeypatch)
+    replay_graphs_by_direct_calls(monkeypatch)
     out = []
     for over in ({"compile": False}, {"compile": True, "compile_scope": "step"}):
         sol = _solver(**over, skin=0.5, rebuild_every=3)
@@ -123,8 +120,7 @@ def test_whole_step_compile_of_graph_bodies_matches_eager(monkeypatch):
         r = Runner(sol, sync_every=4, max_steps=10).start()
         r.advance_to(1e9)
         if over["compile"]:
-            g = sol._graphs
-            assert g._both_run is not g._both_body and g._core_run is not g._core_body  # the compiled bodies ran
+            assert sol.graphs.bodies_compiled  # the compiled bodies ran
         out.append((r.frame_state(), r.carry, r.step_count))
     (sa, ca, na), (sb, cb, nb) = out
     assert na == nb == 10 and float(ca.t) == pytest.approx(float(cb.t), rel=1e-12)
@@ -141,15 +137,13 @@ def test_whole_step_compile_of_graph_bodies_matches_eager(monkeypatch):
                                   ["scene=dam_break_3d", "scene.resolution=4"]])
 def test_graph_bodies_make_no_tensor_from_host_data(monkeypatch, over):
     """Inside a CUDA-graph capture a tensor made from host data (torch.tensor of Python numbers) is
-    a pageable host-to-device copy, which the capture refuses: on an H100 the periodic Taylor-Green
-    vortex failed so (2026-12-15, the minimum-image displacement of the skin check). Here the graph
+    a pageable host-to-device copy, which the capture refuses (the minimum-image displacement of the
+    skin check in a periodic scene is one place where such a tensor is easy to make). Here the graph
     bodies run on the CPU as the capture runs them (two warm-up calls, buffers restored, then the
     replays), and no replay may make such a tensor (``aten.lift_fresh``). The right-hand side and
     the stage update are left out of the watch: on a GPU they always run compiled (CUDA graphs need
     compile), where inductor makes such constants without a copy; all the rest runs eagerly there."""
     from torch.utils._python_dispatch import TorchDispatchMode, _disable_current_modes
-
-    from torchsph import runner as R
 
     made = []
 
@@ -159,9 +153,8 @@ def test_graph_bodies_make_no_tensor_from_host_data(monkeypatch, over):
                 made.append(args[0].tolist())
             return func(*args, **(kwargs or {}))
 
-    def capture(self, body, warmup=2):
-        bufs = (self.F, self.ptype, self.pid, self.idx, self.count, self.overflow, self.order, self.ref, self.Cf,
-                self.Ci)
+    def capture(ex, body, warmup=2):
+        bufs = ex.buffers()
         saved = [b.clone() for b in bufs]
         for _ in range(warmup):
             body()
@@ -175,8 +168,7 @@ def test_graph_bodies_make_no_tensor_from_host_data(monkeypatch, over):
                     body()
         return Replay()
 
-    monkeypatch.setattr(R._Graphs, "_capture", capture)
-    monkeypatch.setattr(R.torch.cuda, "graph_pool_handle", lambda: None)
+    monkeypatch.setattr(GraphExecutor, "capture", staticmethod(capture))
     cfg = compose(over)
     scfg = OmegaConf.to_object(cfg.solver)
     scfg.compile = False
@@ -189,7 +181,7 @@ def test_graph_bodies_make_no_tensor_from_host_data(monkeypatch, over):
                 return fn(*a)
         return call
 
-    sol.rhs_fn, sol._advance = unwatched(sol.rhs_fn), unwatched(sol._advance)
+    sol.rhs_fn, sol.update_fn = unwatched(sol.rhs_fn), unwatched(sol.update_fn)
     r = Runner(sol, sync_every=3, max_steps=4).start()
     r.advance_to(1e9)
     assert r.step_count == 4
@@ -200,18 +192,52 @@ def test_whole_step_compile_launches_an_eighth_of_the_work_of_the_rhs_scope(monk
     """The per-step floor of a small GPU run is one launch per operation. Under compile_scope=rhs
     the eager glue around the compiled right-hand sides (dt, blends, EOS, checks, carry, packing)
     is ~140 operations a step; compiling the whole step must fuse it into a few loops around the
-    opaque fused-kernel calls (scripts/count_step_kernels.py counts it the same way)."""
+    opaque fused-kernel calls (scripts/benchmarks/count_step_kernels.py counts it the same way)."""
     import importlib.util
     import os
 
-    path = os.path.join(os.path.dirname(__file__), "..", "scripts", "count_step_kernels.py")
+    path = os.path.join(os.path.dirname(__file__), "..", "scripts", "benchmarks", "count_step_kernels.py")
     spec = importlib.util.spec_from_file_location("count_step_kernels", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    _graphs_without_capture(monkeypatch)
+    replay_graphs_by_direct_calls(monkeypatch)
     rhs, step = (mod.count(scope, torch.device("cpu"), 10) for scope in ("rhs", "step"))
     assert rhs["interactions"] == step["interactions"] == "fused"
     assert rhs["step"] > 100 and rhs["rebuild_step"] > rhs["step"]
     assert step["step"] <= rhs["step"] / 8 and step["rebuild_step"] <= rhs["rebuild_step"] / 8
     # what is left: per RK stage one wall-pressure and one rates call of the fused kernel
     assert step["step_top"].get("torchsph_cpu::wcsph_rates") == 3
+
+
+def test_eager_step_carries_the_stage_labels():
+    """torch.profiler sees the three stages of an eager step under their torchsph.* labels."""
+    from torch.profiler import ProfilerActivity, profile
+
+    r = Runner(_solver(compile=False), max_steps=2).start()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        r.advance_to(1e9)
+    names = {e.name for e in prof.events()}
+    assert {"torchsph.neighbors", "torchsph.interactions", "torchsph.update"} <= names
+
+
+def test_auto_fallback_to_pairs_says_why_once(tmp_path, monkeypatch, caplog):
+    """interactions=auto on a scene the fused kernel does not cover runs the pair path, says so
+    once in the log, and run_summary.json records the path and the reason."""
+    import json
+    import logging
+
+    from torchsph import execution
+    from torchsph.app import run
+
+    monkeypatch.setattr(execution, "_announced", set())
+    cfg = compose(["scene=taylor_green", "scene.resolution=16", "scene.t_end=0.002", "output.progress=false",
+                   "output.plots=false", "output.trajectory=false", "solver.neighbors=torch"])
+    with caplog.at_level(logging.INFO, logger="torchsph"):
+        a = Solver(build_scene(cfg), cfg.solver)
+        run(cfg, tmp_path)
+    assert a.interactions == "pairs" and "LaminarViscosity" in a.interactions_reason
+    said = [r.getMessage() for r in caplog.records if "solver.interactions=auto" in r.getMessage()]
+    assert len(said) == 1 and "pairs" in said[0] and "LaminarViscosity" in said[0]
+    summary = json.loads((tmp_path / "run_summary.json").read_text())
+    assert summary["interactions"] == "pairs" and summary["interactions_reason"] == a.interactions_reason
+    assert summary["neighbors"] == "torch" and summary["neighbors_reason"] == "solver.neighbors=torch"

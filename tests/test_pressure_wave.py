@@ -11,7 +11,8 @@ from torchsph.domain import Domain
 from torchsph.eos import Polynomial
 from torchsph.geometry import lattice
 from torchsph.kernels import make_kernel
-from torchsph.runner import Runner, Solver
+from torchsph.runner import Runner
+from torchsph.solver import Solver
 from torchsph.scenes import Scene, make_state
 from torchsph.sources import BeamDeposition, GaussianDeposition, e0_for_peak_pressure
 from torchsph.state import FLUID
@@ -67,8 +68,8 @@ def _block_scene(tensile: bool):
     terms = [Continuity(), PressureGradient(), ArtificialViscosity(alpha=0.5, beta=1.0), InternalEnergy(alpha=0.5, beta=1.0)]
     if tensile:
         terms.append(TensileCorrection(w_dp=float(kernel.w(torch.tensor(dx), 1.3 * dx))))
-    return Scene(name="block", dim=2, dx=dx, domain=Domain((-0.01, -0.01), (0.026, 0.026)), state=state, eos=eos,
-                 terms=tuple(terms), t_end=1.0, frame_dt=1.0, rho0=13546.0)
+    return Scene(name="block", dim=2, dx=dx, h=1.3 * dx, kernel=kernel, domain=Domain((-0.01, -0.01), (0.026, 0.026)),
+                 state=state, eos=eos, terms=tuple(terms), t_end=1.0, frame_dt=1.0, rho0=13546.0)
 
 
 def _total_energy(s):

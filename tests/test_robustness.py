@@ -18,8 +18,9 @@ import torch
 
 from torchsph import checkpoint as ckpt
 from torchsph.app import compose, run
+from torchsph.errors import DENSITY, LOST, NAN, SimulationError
 from torchsph.io import CSVWriter, TrajectoryWriter, read_csv_rows, read_table, read_trajectory
-from torchsph.runner import Runner, SimulationError
+from torchsph.runner import Runner
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE = ["scene.H_over_dx=6", "scene.t_end=0.03", "scene.frame_dt=0.005", "run.checkpoint_every=0.01",
@@ -188,7 +189,7 @@ def test_h5_append_touches_no_metadata(tmp_path):
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     cfg = compose(BASE)
     from torchsph.app import build_scene
-    from torchsph.runner import Solver
+    from torchsph.solver import Solver
 
     runner = Runner(Solver(build_scene(cfg), cfg.solver)).start()
     path = ckpt.save(tmp_path / "checkpoint.pt", runner, cfg, 1, 0.0, 0)
@@ -241,17 +242,18 @@ def test_blowup_saves_last_good_and_resumes(tmp_path):
 
 def test_overflow_that_keeps_growing_stops_cleanly(tmp_path, monkeypatch):
     """A neighbour overflow that regrowth cannot fix ends in one line, with a last good state."""
-    from torchsph import runner as rmod
+    from torchsph.errors import OVERFLOW
+    from torchsph.solver import Solver
 
-    real_step = rmod.Solver.step
+    real_step = Solver.step
 
     def always_overflow(self, *a, **k):
         s, nbrs, ref, carry = real_step(self, *a, **k)
-        carry.flags = carry.flags | rmod.OVERFLOW
+        carry.flags = carry.flags | OVERFLOW
         return s, nbrs, ref, carry
 
-    monkeypatch.setattr(rmod.Solver, "step", always_overflow)
-    monkeypatch.setattr(rmod.Runner, "MAX_REGROWTHS", 2)
+    monkeypatch.setattr(Solver, "step", always_overflow)
+    monkeypatch.setattr(Runner, "MAX_REGROWTHS", 2)
     with pytest.raises(SimulationError) as ei:
         run(compose([*BASE[:1], "scene.t_end=0.002", "scene.frame_dt=0.002", *BASE[3:]]), tmp_path)
     msg = str(ei.value)
@@ -262,7 +264,7 @@ def test_overflow_that_keeps_growing_stops_cleanly(tmp_path, monkeypatch):
 def test_host_syncs_once_per_chunk(monkeypatch):
     """No host sync per step: one per chunk, and run.sync_every bounds the chunk."""
     from torchsph.app import build_scene
-    from torchsph.runner import Solver
+    from torchsph.solver import Solver
 
     cfg = compose(BASE)
     for sync_every in (0, 3):
@@ -290,3 +292,35 @@ def test_host_syncs_once_per_chunk(monkeypatch):
             assert len(chunks) <= 2  # a frame is one chunk (two when the adaptive dt shrank)
         else:
             assert sizes.max() <= sync_every and len(chunks) <= -(-steps // sync_every) + 1
+
+
+@pytest.mark.parametrize("periodic", [False, True])
+def test_one_health_check_flags_on_the_device_and_counts_on_the_host(periodic):
+    """The per-particle masks of Solver.health give both the device flag (check) and the host
+    count after a stop (count_bad): a NaN, two densities out of bounds and one particle outside
+    the box; outside along a periodic axis is not lost."""
+    from torchsph.app import build_scene
+    from torchsph.solver import Solver
+    from torchsph.state import FLUID
+
+    over = ["scene=taylor_green", "scene.resolution=16"] if periodic else BASE
+    cfg = compose(over)
+    sol = Solver(build_scene(cfg), cfg.solver, "cpu", torch.float64, (0.5, 2.0))
+    s = sol.initial_state()
+    assert int(sol.check(s)) == 0 and sol.count_bad(s, NAN | DENSITY | LOST) == 0
+    f = torch.nonzero(s.ptype == FLUID).flatten()
+    rho, pos = s.rho.clone(), s.pos.clone()
+    rho[f[0]] = float("nan")
+    rho[f[1]] = 3.0 * sol.scene.rho0
+    rho[f[2]] = 0.1 * sol.scene.rho0
+    pos[f[3], 0] = sol.scene.domain.hi[0] + 1.0
+    bad = s.replace(rho=rho, pos=pos)
+    masks = sol.health(bad)
+    assert set(masks) == {NAN, DENSITY, LOST}
+    assert masks[NAN].nonzero().flatten().tolist() == [int(f[0])]
+    assert sorted(masks[DENSITY].nonzero().flatten().tolist()) == sorted([int(f[1]), int(f[2])])
+    lost = [] if periodic else [int(f[3])]
+    assert masks[LOST].nonzero().flatten().tolist() == lost
+    assert int(sol.check(bad)) == NAN | DENSITY | (0 if periodic else LOST)
+    assert sol.count_bad(bad, NAN) == 1 and sol.count_bad(bad, DENSITY) == 2
+    assert sol.count_bad(bad, NAN | DENSITY | LOST) == 3 + len(lost)

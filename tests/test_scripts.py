@@ -1,6 +1,6 @@
-"""The sweep workflow a user runs: a Hydra multirun, then scripts/convergence.py and
-scripts/speed_vs_error.py on its folder (the commands of docs/verification.md and
-docs/speed_vs_error.md, at toy size)."""
+"""The sweep workflow a user runs: a Hydra multirun, then scripts/validation/convergence.py and
+scripts/benchmarks/speed_vs_error.py on its folder (the commands of docs/verification.md and
+results/benchmarks/speed_vs_error.md, at toy size)."""
 import os
 import subprocess
 import sys
@@ -24,7 +24,7 @@ def tg_sweep(tmp_path_factory):
 
 def test_speed_vs_error_table_plot_and_commands(tg_sweep, tmp_path):
     md, png = tmp_path / "sve.md", tmp_path / "sve.png"
-    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "speed_vs_error.py"), str(tg_sweep), "--md", str(md),
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "benchmarks" / "speed_vs_error.py"), str(tg_sweep), "--md", str(md),
                         "--png", str(png), "--note", "toy sweep"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     text = md.read_text()
@@ -41,14 +41,14 @@ def test_speed_vs_error_table_plot_and_commands(tg_sweep, tmp_path):
 
 
 def test_convergence_prints_an_order(tg_sweep):
-    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "convergence.py"), str(tg_sweep)], cwd=ROOT,
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "validation" / "convergence.py"), str(tg_sweep)], cwd=ROOT,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     assert "order" in p.stdout.lower() and "taylor_green" in p.stdout
 
 
 def test_speed_vs_error_without_runs_says_so(tmp_path):
-    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "speed_vs_error.py"), str(tmp_path)], cwd=ROOT,
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "benchmarks" / "speed_vs_error.py"), str(tmp_path)], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert p.returncode != 0 and "no runs" in p.stderr
 
@@ -59,7 +59,7 @@ def test_taylor_green_error_catches_a_late_blow_up(tg_sweep, tmp_path):
     import csv
     import shutil
 
-    sys.path.insert(0, str(ROOT / "scripts"))
+    sys.path.insert(0, str(ROOT / "scripts" / "benchmarks"))
     from speed_vs_error import collect
 
     run = next(p.parent for p in sorted(tg_sweep.rglob("diagnostics.csv")))
@@ -80,7 +80,7 @@ def test_taylor_green_error_catches_a_late_blow_up(tg_sweep, tmp_path):
 def test_validate_hydrostatic_reuses_only_a_run_made_with_the_same_settings(tmp_path):
     """--reuse reads a finished run only when its config.yaml has the resolution and every --extra
     override; a run made with other settings is run again, not reported under the new ones."""
-    sys.path.insert(0, str(ROOT / "scripts"))
+    sys.path.insert(0, str(ROOT / "scripts" / "validation"))
     from validate_hydrostatic import main
 
     out, rep = tmp_path / "runs", tmp_path / "report"
@@ -104,7 +104,7 @@ def test_speed_vs_error_archive_regenerates_the_same_table(tg_sweep, tmp_path):
     shutil.copytree(tg_sweep, work / "tg")
     arch = tmp_path / "arch"
     md1, md2 = tmp_path / "a.md", tmp_path / "b.md"
-    run = [sys.executable, str(ROOT / "scripts" / "speed_vs_error.py")]
+    run = [sys.executable, str(ROOT / "scripts" / "benchmarks" / "speed_vs_error.py")]
     # the sweep named twice (its folder and a run inside it): each run counted once
     p = subprocess.run(run + [str(work / "tg"), str(work / "tg" / "0"), "--md", str(md1), "--png", str(tmp_path / "a.png"),
                               "--archive", str(arch)], cwd=ROOT, capture_output=True, text=True, timeout=300)
@@ -121,3 +121,21 @@ def test_speed_vs_error_archive_regenerates_the_same_table(tg_sweep, tmp_path):
     assert [[r[k] for k in key] for r in rows1] == [[r[k] for k in key] for r in rows2]
     assert (arch / "tg" / "0" / ".hydra" / "overrides.yaml").exists()
     assert "--archive" in md1.read_text()
+
+
+def test_gpu_suite_lists_its_steps_and_refuses_an_unknown_one(tmp_path):
+    """scripts/benchmarks/run_gpu_suite.sh: --help names every step; an unknown step is a failed
+    step (exit status 1), reported with the help pointer, and the output folder holds its logs."""
+    import shutil
+
+    if shutil.which("bash") is None:
+        pytest.skip("no bash")
+    suite = ROOT / "scripts" / "benchmarks" / "run_gpu_suite.sh"
+    p = subprocess.run(["bash", str(suite), "--help"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2
+    for step in ("build", "check_fused", "check_nbrs", "check_e2e", "vdb3d", "bench", "kcount", "sw_db", "hydro"):
+        assert step in p.stdout
+    out = tmp_path / "out"
+    p = subprocess.run(["bash", str(suite), str(out), "no_such_step"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1 and "unknown step 'no_such_step'" in p.stdout
+    assert (out / "logs").is_dir() and (out / "gpu.txt").exists()

@@ -27,7 +27,7 @@ def _last(res, key):
 def test_laminar_viscosity_shear_wave():
     """Morris viscosity on a periodic shear wave u = sin(k y): dv/dt = -nu k^2 u within 5 %."""
     from torchsph.app import build_scene
-    from torchsph.runner import Solver
+    from torchsph.solver import Solver
     from torchsph.terms import LaminarViscosity, make_pairs
 
     cfg = compose(["scene=taylor_green", "scene.resolution=40"])
@@ -110,7 +110,7 @@ def test_high_sound_speed_at_the_cfl_limit_needs_density_diffusion(tmp_path):
     diffusion the tank holds (measured 2.4 %; the probe at y = 0.1 H sits 0.8 dx above the floor);
     without it the continuity equation's density noise, times c0^2, wrecks the pressure (2.6 % at
     t* = 3, 30 % at t* = 5, 95 % at t* = 6; 70 % median over t* 2-20 at 10 across:
-    docs/stability_cfl.md)."""
+    results/validation/stability_cfl.md)."""
     err = {}
     for name, ov in (("scene", []), ("no_dd", ["scene.delta=0"])):
         res = _run(tmp_path / name, ["scene=hydrostatic", "scene.resolution=8", "scene.t_star_end=6",
@@ -124,7 +124,7 @@ def test_high_sound_speed_at_the_cfl_limit_needs_density_diffusion(tmp_path):
 def test_dam_break_at_the_cfl_limit_matches_the_small_step(tmp_path):
     """A small CFL margin: the dam break at solver.cfl = 1 (dt 4x the default's) runs through the
     right-wall impact (t* = 3, H/10) and its front stays within 0.01 H of the cfl = 0.25 run
-    (measured 0.004 H; docs/stability_cfl.md has H/20 to t* = 5.5)."""
+    (measured 0.004 H; results/validation/stability_cfl.md has H/20 to t* = 5.5)."""
     fronts = {}
     for cfl in (0.25, 1.0):
         res = _run(tmp_path / str(cfl), ["scene=dam_break", "scene.H_over_dx=10", "scene.t_end=0.958",
@@ -140,13 +140,13 @@ def test_hydrostatic_weight_reference():
     the pressure is rho0 g (H - y) exactly, so the two references differ by the column's extra
     weight, g int (rho - rho0) dy with the Tait density, here integrated numerically."""
     from torchsph.app import build_scene
-    from torchsph.runner import Solver
+    from torchsph.solver import Solver
 
     cfg = compose(["scene=hydrostatic", "scene.resolution=20"] + BASE)
     sc = build_scene(cfg)
     sol = Solver(sc, cfg.solver, "cpu", torch.float64)
     s = sol.initial_state()
-    d = sc.diagnostics(s, 0.0, sol.kernel, sol.h)
+    d = sc.diagnostics(s, 0.0)
     for k in ("p_rel_y20", "p_rel_y40", "p_rel_y70"):
         assert abs(d[k]) < 1e-6, k
     eos, H, g = sc.eos, 1.0, 9.81
@@ -209,5 +209,5 @@ def test_hydrostatic_negative_damping_raises():
     from torchsph.app import build_scene
     from torchsph.config import ConfigError
 
-    with pytest.raises(ConfigError, match="damp_t_star and scene.damp_rate must be >= 0"):
+    with pytest.raises(ConfigError, match="scene.damp_t_star must be >= 0"):
         build_scene(compose(["scene=hydrostatic", "scene.damp_t_star=-1"] + BASE))

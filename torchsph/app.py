@@ -4,25 +4,38 @@
 
     from torchsph.app import run, compose
     result = run(compose(["scene=dam_break", "scene.H_over_dx=20", "scene.t_end=0.1"]), "out/")
+
+A run is a sequence of named steps, each a function below: ``build`` (scene, its size and
+memory estimate (``torchsph.limits``), solver, runner), ``restore_or_start`` (from a checkpoint,
+or the initial state), ``prepare_output`` (the folder, made only now that every check has passed,
+and writable), ``open_writers`` (trajectory, diagnostics, probes, config.yaml), ``loop_frames``
+(advance frame by frame, write each, checkpoint), ``finish`` (plots, run_summary.json, the result).
 """
 from __future__ import annotations
 
+import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from .config import ConfigError, validate
-from .io import CSVWriter, TrajectoryWriter, provenance
-from .runner import Runner, SimulationError, Solver
-from .scenes import SCENES
+from . import checkpoint as ckpt
+from . import limits, output_dir
+from .configure import register_configs, validate
+from .errors import ConfigError, SimulationError
+from .io import CSVWriter, TrajectoryWriter, atomic_write_text, provenance, read_csv_rows
+from .probes import ProbeRecorder
+from .runner import Runner
+from .scenes import make_scene, resolve_scene_overrides
+from .solver import Solver
 from .state import FLUID
 
 BASE_COLUMNS = ["time", "step", "dt", "kinetic_energy", "mass", "max_speed"]
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
 @dataclass
@@ -38,22 +51,47 @@ class RunResult:
     runner: Runner
 
 
+@dataclass
+class Simulation:
+    """What ``build`` makes: the scene, its solver and the loop driving it."""
+
+    scene: object
+    solver: Solver
+    runner: Runner
+
+
+@dataclass
+class Outputs:
+    """The open output files of a run and the frames still to write.
+
+    ``frames``: frames written so far (those before a checkpoint included); ``todo``: the output
+    times still to reach (s); ``rows``: the diagnostics rows so far (for the returned table)."""
+
+    outdir: Path
+    todo: list
+    frames: int
+    diag: CSVWriter
+    traj: TrajectoryWriter | None = None
+    probes: ProbeRecorder | None = None
+    rows: list = field(default_factory=list)
+
+
 def compose(overrides: list[str] | None = None):
     """The resolved config for ``overrides``, as ``python -m torchsph`` would see it."""
     from hydra import compose as hcompose
     from hydra import initialize_config_dir
 
-    from .config import conf_dir, register_configs
+    from .config import conf_dir
 
+    overrides = resolve_scene_overrides(list(overrides or []))  # a user's scene module is imported here
     register_configs()
     with initialize_config_dir(config_dir=str(conf_dir()), version_base=None):
-        return hcompose(config_name="config", overrides=list(overrides or []))
+        return hcompose(config_name="config", overrides=overrides)
 
 
 def build_scene(cfg):
     validate(cfg)
-    cfg_cls, build = SCENES[cfg.scene.name]
-    return build(OmegaConf.to_object(cfg.scene) if OmegaConf.is_config(cfg.scene) else cfg.scene, cfg.solver)
+    return make_scene(cfg.scene, cfg.solver)
 
 
 def base_diagnostics(s, t: float, step: int, dt: float) -> dict:
@@ -64,16 +102,6 @@ def base_diagnostics(s, t: float, step: int, dt: float) -> dict:
             "mass": float(m.sum()), "max_speed": float(speed.max())}
 
 
-def _check_writable(outdir: Path) -> None:
-    try:
-        outdir.mkdir(parents=True, exist_ok=True)
-        probe = outdir / ".write_test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as err:
-        raise ConfigError(f"output folder {outdir} cannot be written: {err.strerror or err}") from err
-
-
 def frame_times(t_end: float, frame_dt: float) -> list[float]:
     n_frames = max(1, int(round(t_end / frame_dt)))
     times = [min(t_end, k * frame_dt) for k in range(n_frames + 1)]
@@ -82,48 +110,41 @@ def frame_times(t_end: float, frame_dt: float) -> list[float]:
     return times
 
 
-def _write_summary(outdir: Path, solver, runner, wall: float, n: int, n_fluid: int) -> None:
-    """run_summary.json: the resolved execution path and the loop's wall time (s), for speed tables."""
-    import json
-
-    from .io import atomic_write_text
-
-    dev = solver.device
-    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"cpu x{torch.get_num_threads()} threads"
-    atomic_write_text(outdir / "run_summary.json", json.dumps({
-        "wall_s": wall, "steps": runner.step_count, "particles": n, "fluid_particles": n_fluid,
-        "interactions": solver.interactions, "neighbors": solver.backend, "compiled": solver.compiled,
-        "cuda_graphs": solver.use_graphs, "device_name": name, "torch": torch.__version__}, indent=1))
-
-
-def run(cfg, outdir, progress: bool | None = None) -> RunResult:
-    """Run the scene of ``cfg``, writing every output file into ``outdir``.
-
-    With ``run.checkpoint_every`` (simulated s) or ``run.checkpoint_every_steps`` a checkpoint is
-    written at the first output frame past each interval and at the end; ``run.resume`` continues
-    from one (see torchsph.checkpoint and docs/robustness.md). On a blow-up the state at the start
-    of the failed frame is saved as ``last_good.pt`` and SimulationError is raised.
-    """
-    from . import checkpoint as ckpt
-
+# -- the steps of a run ------------------------------------------------------------------------
+def prepare_output(cfg, outdir) -> Path:
+    """The output folder, created and checked writable, and the config validated (ConfigError)."""
     outdir = Path(outdir)
-    _check_writable(outdir)
+    output_dir.prepare(outdir)
     validate(cfg)
-    ck = ckpt.resolve(cfg.run.resume, outdir)  # before any particle is made
+    return outdir
+
+
+def build(cfg) -> Simulation:
+    """Scene, solver and runner of ``cfg`` (no step taken yet)."""
     scene = build_scene(cfg)
-    dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
-    solver = Solver(scene, cfg.solver, cfg.device, dtype, tuple(cfg.run.density_bounds))
-    runner = Runner(solver, cfg.run.sync_every, cfg.run.max_steps)
+    limits.check_run(scene, cfg)  # particle count and memory stated (refused if too large), range warnings
+    solver = Solver(scene, cfg.solver, cfg.device, DTYPES[cfg.dtype], tuple(cfg.run.density_bounds))
+    return Simulation(scene, solver, Runner(solver, cfg.run.sync_every, cfg.run.max_steps))
+
+
+def restore_or_start(sim: Simulation, cfg, ck: dict | None) -> None:
+    """The runner at the checkpoint ``ck`` (checked against the config), or at the initial state;
+    a fixed solver.dt above the stability limit is a ConfigError."""
     if ck is not None:
-        ckpt.check_compatible(ck, cfg, scene.state.n, scene.dim)
-        runner.restore(ck["runner"])
+        ckpt.check_compatible(ck, cfg, sim.scene.state.n, sim.scene.dim)
+        ckpt.restore(sim.runner, ck["runner"])
     else:
-        runner.start()
+        sim.runner.start()
     try:
-        runner.check_fixed_dt()
+        sim.runner.check_fixed_dt()
     except ValueError as err:
         raise ConfigError(str(err)) from err
 
+
+def open_writers(sim: Simulation, cfg, outdir: Path, ck: dict | None) -> Outputs:
+    """Open trajectory.h5, diagnostics.csv and probes.csv (continuing a checkpoint's files: this
+    folder's, else the checkpoint's folder's) and write config.yaml."""
+    scene, solver, runner = sim.scene, sim.solver, sim.runner
     frame_dt = cfg.output.frame_dt or scene.frame_dt
     times = frame_times(scene.t_end, frame_dt)
     frames0 = ck["frames"] if ck is not None else 0
@@ -142,13 +163,24 @@ def run(cfg, outdir, progress: bool | None = None) -> RunResult:
     capacity = frames0 + len(todo) + (0 if ck is not None else 1)
     traj = None
     if cfg.output.trajectory:
-        if ck is not None:
-            traj = TrajectoryWriter(outdir / "trajectory.h5", ptype, scene.dim, attrs, capacity, keep_frames=frames0,
-                                    source=source("trajectory.h5"))
+        if ck is not None:  # continue the trajectory, or start a new one at the checkpoint's frame
+            keep, first, why = output_dir.trajectory_to_continue(source("trajectory.h5"), frames0)
+            if first:
+                attrs[output_dir.FIRST_FRAME] = first
+            if keep is None:
+                print(f"torchsph: {why}: a new trajectory starts at the checkpoint's frame (t={runner.t:.6g} s, "
+                      f"frame {first}) in {outdir / 'trajectory.h5'}", flush=True)
+                traj = TrajectoryWriter(outdir / "trajectory.h5", ptype, scene.dim, attrs, len(todo) + 1)
+                s_ck = runner.frame_state()
+                traj.append(runner.t, s_ck.pos.cpu().numpy(), s_ck.vel.cpu().numpy(), s_ck.rho.cpu().numpy(),
+                            s_ck.p.cpu().numpy())
+            else:
+                traj = TrajectoryWriter(outdir / "trajectory.h5", ptype, scene.dim, attrs, capacity - first,
+                                        keep_frames=keep, source=source("trajectory.h5"))
         else:
             traj = TrajectoryWriter(outdir / "trajectory.h5", ptype, scene.dim, attrs, capacity)
     s0 = runner.frame_state()
-    extra = list(scene.diagnostics(s0, runner.t, solver.kernel, solver.h)) if scene.diagnostics else []
+    extra = list(scene.diagnostics(s0, runner.t)) if scene.diagnostics else []
     if ck is not None:
         diag = CSVWriter(outdir / "diagnostics.csv", BASE_COLUMNS + extra, resume=True, keep_rows=frames0,
                          source=source("diagnostics.csv"))
@@ -156,100 +188,157 @@ def run(cfg, outdir, progress: bool | None = None) -> RunResult:
         diag = CSVWriter(outdir / "diagnostics.csv", BASE_COLUMNS + extra)
     probes = None
     if scene.probes:  # point probes sampled every scene.probe_every steps into probes.csv
-        from .probes import ProbeRecorder
-
-        if ck is None:
-            probes = ProbeRecorder(outdir / "probes.csv", scene.probes, solver.kernel, solver.h)
-        else:  # keep the samples up to the checkpoint's time (built on a scratch file, then swapped)
-            scratch = outdir / "probes.csv.new"
-            probes = ProbeRecorder(scratch, scene.probes, solver.kernel, solver.h)
-            t_ck = runner.t
-            probes.writer = CSVWriter(outdir / "probes.csv", probes.writer.columns, resume=True,
-                                      keep=lambda r: float(r["time"]) <= t_ck, source=source("probes.csv"))
-            probes.last_t = t_ck
-            scratch.unlink(missing_ok=True)
+        resume_t = runner.t if ck is not None else None  # keep the samples up to the checkpoint's time
+        probes = ProbeRecorder(outdir / "probes.csv", scene.probes, scene.kernel, scene.h, resume_t=resume_t,
+                               source=source("probes.csv"))
         if scene.probe_every:
             runner.sync_every = min(runner.sync_every or scene.probe_every, scene.probe_every)
-    from .io import atomic_write_text
-
     atomic_write_text(outdir / "config.yaml", config_yaml)
+    return Outputs(outdir, todo, frames0, diag, traj, probes)
 
+
+def write_frame(sim: Simulation, out: Outputs, t: float) -> dict:
+    """One output frame at time t: probes, trajectory, diagnostics row (returned)."""
+    scene, runner = sim.scene, sim.runner
+    s = runner.frame_state()
+    row = base_diagnostics(s, t, runner.step_count, runner.dt)
+    if scene.diagnostics:
+        row.update(scene.diagnostics(s, t))
+    if out.probes is not None:
+        out.probes.sample(s, t)
+    if out.traj is not None:  # trajectory first: a checkpoint's frame count is then always on disk
+        out.traj.append(t, s.pos.cpu().numpy(), s.vel.cpu().numpy(), s.rho.cpu().numpy(), s.p.cpu().numpy())
+    out.diag.append(row)
+    out.frames += 1
+    return row
+
+
+class ProgressBar:
+    """tqdm bar over simulated time on stderr with steps/s and dt; ``update`` after each chunk."""
+
+    def __init__(self, scene, runner: Runner):
+        from .progress import make_progress  # tqdm on a terminal, else a line every 10 %
+
+        self.bar = make_progress(scene.t_end, runner.t, scene.name, file=sys.stderr)
+        self.t, self.w, self.step = runner.t, time.perf_counter(), runner.step_count
+
+    def update(self, r: Runner) -> None:
+        now = time.perf_counter()
+        sps = (r.step_count - self.step) / max(now - self.w, 1e-9)
+        self.bar.update(r.t - self.t)
+        self.bar.set_postfix_str(f"step {r.step_count}, {sps:.0f} steps/s, dt={r.dt:.3g} s")
+        self.t, self.w, self.step = r.t, now, r.step_count
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+class CheckpointCadence:
+    """Checkpoints at the first output frame past each ``run.checkpoint_every`` (simulated s) or
+    ``run.checkpoint_every_steps``, and at the end; ``last_t`` / ``last_step`` of the latest one."""
+
+    def __init__(self, cfg, ck: dict | None):
+        self.cfg = cfg
+        self.every_t, self.every_n = cfg.run.checkpoint_every, cfg.run.get("checkpoint_every_steps", None)
+        self.last_t = ck["last_checkpoint_t"] if ck else 0.0
+        self.last_step = ck["last_checkpoint_step"] if ck else 0
+
+    def maybe_save(self, runner: Runner, out: Outputs, final: bool) -> None:
+        if self.every_t is None and self.every_n is None:
+            return
+        due = final or (self.every_t is not None and runner.t >= self.last_t + self.every_t * (1 - 1e-9)) \
+            or (self.every_n is not None and runner.step_count >= self.last_step + self.every_n)
+        if due:
+            ckpt.save(out.outdir / ckpt.CHECKPOINT, runner, self.cfg, out.frames, runner.t, runner.step_count)
+            self.last_t, self.last_step = runner.t, runner.step_count
+
+    def save_last_good(self, runner: Runner, out: Outputs, err: SimulationError) -> None:
+        """After a blow-up: the state at the start of the failed frame as last_good.pt, named in ``err``."""
+        if runner.last_good is None:
+            return
+        p = ckpt.save(out.outdir / ckpt.LAST_GOOD, runner, self.cfg, out.frames, self.last_t, self.last_step,
+                      kind="last_good")
+        err.args = (f"{err}; last good state (t={runner.last_good.t:.6g} s, step {runner.last_good.step_count}) "
+                    f"saved to {p}",)
+
+
+def loop_frames(sim: Simulation, cfg, out: Outputs, ck: dict | None, progress: bool | None) -> float:
+    """Advance to every output time, writing each frame and checkpointing on the cadence; the
+    loop's wall time (s). On a blow-up the last good state is saved and SimulationError raised."""
+    runner = sim.runner
     show = cfg.output.progress if progress is None else progress
-    bar = None
-    if show:
-        from tqdm import tqdm
-
-        bar = tqdm(total=scene.t_end, initial=runner.t, unit="s", unit_scale=False, desc=scene.name, file=sys.stderr,
-                   bar_format="{desc}: {percentage:3.0f}%|{bar}| t={n:.4g}/{total:.4g} s [{elapsed}<{remaining}{postfix}]")
+    bar = ProgressBar(sim.scene, runner) if show else None
     t_wall = time.perf_counter()
-    last = {"t": runner.t, "w": t_wall, "step": runner.step_count}
 
     def on_sync(r: Runner):
-        if probes is not None:
-            probes.sample(r.s, r.t)
-        if bar is None:
-            return
-        now = time.perf_counter()
-        sps = (r.step_count - last["step"]) / max(now - last["w"], 1e-9)
-        bar.update(r.t - last["t"])
-        bar.set_postfix_str(f"step {r.step_count}, {sps:.0f} steps/s, dt={r.dt:.3g} s")
-        last.update(t=r.t, w=now, step=r.step_count)
+        if out.probes is not None:
+            out.probes.sample(r.s, r.t)
+        if bar is not None:
+            bar.update(r)
 
-    frames = {"n": frames0}
-
-    def write_frame(t):
-        s = runner.frame_state()
-        row = base_diagnostics(s, t, runner.step_count, runner.dt)
-        if scene.diagnostics:
-            row.update(scene.diagnostics(s, t, solver.kernel, solver.h))
-        if probes is not None:
-            probes.sample(s, t)
-        if traj is not None:  # trajectory first: a checkpoint's frame count is then always on disk
-            traj.append(t, s.pos.cpu().numpy(), s.vel.cpu().numpy(), s.rho.cpu().numpy(), s.p.cpu().numpy())
-        diag.append(row)
-        frames["n"] += 1
-        return row
-
-    every_t, every_n = cfg.run.checkpoint_every, cfg.run.get("checkpoint_every_steps", None)
-    checkpointing = every_t is not None or every_n is not None
-    cad = {"t": ck["last_checkpoint_t"] if ck else 0.0, "step": ck["last_checkpoint_step"] if ck else 0}
-
-    def maybe_checkpoint(final: bool):
-        due = final or (every_t is not None and runner.t >= cad["t"] + every_t * (1 - 1e-9)) \
-            or (every_n is not None and runner.step_count >= cad["step"] + every_n)
-        if checkpointing and due:
-            ckpt.save(outdir / ckpt.CHECKPOINT, runner, cfg, frames["n"], runner.t, runner.step_count)
-            cad.update(t=runner.t, step=runner.step_count)
-
+    cadence = CheckpointCadence(cfg, ck)
     if ck is not None:  # the frames before the checkpoint, for the returned table
-        from .io import read_csv_rows
-
-        rows = [{k: float(v) for k, v in r.items()} for r in read_csv_rows(outdir / "diagnostics.csv")]
+        out.rows = [{k: float(v) for k, v in r.items()} for r in read_csv_rows(out.outdir / "diagnostics.csv")]
     else:
-        rows = [write_frame(0.0)]
+        out.rows = [write_frame(sim, out, 0.0)]
     try:
-        for t in todo:
+        for t in out.todo:
             runner.advance_to(t, on_sync)
-            rows.append(write_frame(runner.t))
+            out.rows.append(write_frame(sim, out, runner.t))
             stop = cfg.run.max_steps is not None and runner.step_count >= cfg.run.max_steps
-            maybe_checkpoint(final=stop or t == todo[-1])
+            cadence.maybe_save(runner, out, final=stop or t == out.todo[-1])
             if stop:
                 break
     except SimulationError as err:
-        if runner.last_good is not None:
-            p = ckpt.save(outdir / ckpt.LAST_GOOD, runner, cfg, frames["n"], cad["t"], cad["step"], kind="last_good")
-            err.args = (f"{err}; last good state (t={runner.last_good[4]:.6g} s, step {runner.last_good[6]}) "
-                        f"saved to {p}",)
+        cadence.save_last_good(runner, out, err)
         raise
     finally:
         if bar is not None:
             bar.close()
-        if traj is not None:
-            traj.finalize()
-    wall = time.perf_counter() - t_wall
+        if out.traj is not None:
+            out.traj.finalize()
+    return time.perf_counter() - t_wall
+
+
+def write_summary(outdir: Path, sim: Simulation, wall: float, n: int, n_fluid: int) -> None:
+    """run_summary.json: the resolved execution path (with the reasons for the auto choices) and
+    the loop's wall time (s), for speed tables."""
+    solver = sim.solver
+    dev = solver.device
+    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"cpu x{torch.get_num_threads()} threads"
+    atomic_write_text(outdir / "run_summary.json", json.dumps({
+        "wall_s": wall, "steps": sim.runner.step_count, "particles": n, "fluid_particles": n_fluid,
+        **solver.execution(), "device_name": name, "torch": torch.__version__}, indent=1))
+
+
+def finish(sim: Simulation, cfg, out: Outputs, wall: float) -> RunResult:
+    """Plots (when asked), run_summary.json, and the result with the diagnostics table."""
+    scene = sim.scene
     if cfg.output.plots and scene.plots is not None and cfg.output.trajectory:
-        scene.plots(outdir, scene)
+        scene.plots(out.outdir, scene)
+    rows = out.rows
     table = {k: np.array([float(r[k]) for r in rows], dtype=float) for k in rows[0]} if rows else {}
     n_fluid = int((scene.state.ptype == FLUID).sum())
-    _write_summary(outdir, solver, runner, wall, scene.state.n, n_fluid)
-    return RunResult(outdir, frames["n"], runner.step_count, wall, scene.state.n, n_fluid, table, solver, runner)
+    write_summary(out.outdir, sim, wall, scene.state.n, n_fluid)
+    return RunResult(out.outdir, out.frames, sim.runner.step_count, wall, scene.state.n, n_fluid, table,
+                     sim.solver, sim.runner)
+
+
+def run(cfg, outdir, progress: bool | None = None) -> RunResult:
+    """Run the scene of ``cfg``, writing every output file into ``outdir``.
+
+    With ``run.checkpoint_every`` (simulated s) or ``run.checkpoint_every_steps`` a checkpoint is
+    written at the first output frame past each interval and at the end; ``run.resume`` continues
+    from one (see torchsph.checkpoint and docs/robustness.md). On a blow-up the state at the start
+    of the failed frame is saved as ``last_good.pt`` and SimulationError is raised.
+    """
+    validate(cfg)
+    ck = ckpt.resolve(cfg.run.resume, Path(outdir))  # before any particle is made
+    sim = build(cfg)
+    restore_or_start(sim, cfg, ck)
+    outdir = prepare_output(cfg, outdir)  # the folder is made only now, after every check
+    if ck is None:  # a new run: no file of an earlier run in this folder is left beside its results
+        output_dir.clear_previous(outdir)
+    out = open_writers(sim, cfg, outdir, ck)
+    wall = loop_frames(sim, cfg, out, ck, progress)
+    return finish(sim, cfg, out, wall)

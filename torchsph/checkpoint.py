@@ -9,7 +9,7 @@ with ``torch.load(weights_only=True)`` (no code is ever unpickled):
   frames    frames already in trajectory.h5 / rows in diagnostics.csv at this state
   last_checkpoint_t, last_checkpoint_step   the cadence of ``run.checkpoint_every(_steps)``
   n, dim    particle count and dimension
-  runner    Runner.checkpoint_state(): state (sorted order), neighbour list and capacities,
+  runner    ``checkpoint_state(runner)``: state (sorted order), neighbour list and capacities,
             reference positions, carry (t, dt, step, flags, amax, bad_step), skin, steps_run
 
 Files in the output folder: ``checkpoint.pt`` (the latest regular one) and ``last_good.pt`` (the
@@ -19,13 +19,17 @@ fsynced, then renamed over NAME, so a kill at any moment leaves the previous com
 from __future__ import annotations
 
 import os
+from dataclasses import fields
 from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
 
-from .config import ConfigError
+from .errors import CheckpointError
 from .io import fsync_path
+from .neighbors import NeighborList
+from .runner import Runner, Snapshot
+from .state import Carry, ParticleState
 
 FORMAT = "torchsph-checkpoint"
 VERSION = 1
@@ -33,8 +37,46 @@ CHECKPOINT = "checkpoint.pt"
 LAST_GOOD = "last_good.pt"
 
 
-class CheckpointError(ConfigError):
-    """A checkpoint that cannot be used for a restart (one line for the user)."""
+def checkpoint_state(runner: Runner, last_good: bool = False) -> dict:
+    """Everything the loop of ``runner`` depends on, as CPU tensors and plain numbers (its current
+    state, or with ``last_good`` the state at the start of the frame that failed)."""
+    snap = runner.last_good if last_good else runner.snapshot()
+    if snap is None:
+        raise ValueError("no last good state to save")
+
+    def cpu(x):
+        return None if x is None else x.detach().cpu().clone()
+
+    s, nbrs, carry = snap.s, snap.nbrs, snap.carry
+    return {
+        "state": {f.name: cpu(getattr(s, f.name)) for f in fields(s)},
+        "nbrs": {"idx": cpu(nbrs.idx), "count": cpu(nbrs.count), "overflow": cpu(nbrs.overflow),
+                 "order": cpu(nbrs.order), "max_neighbors": int(nbrs.max_neighbors),
+                 "cell_capacity": int(nbrs.cell_capacity)},
+        "ref_pos": cpu(snap.ref_pos),
+        "carry": {k: cpu(getattr(carry, k)) for k in ("t", "dt", "step", "flags", "amax", "bad_step")},
+        "host": {"t": float(snap.t), "dt": float(snap.dt), "step_count": int(snap.step_count),
+                 "steps_run": int(snap.steps_run), "skin": float(snap.skin), "regrowths": int(runner.regrowths)},
+    }
+
+
+def restore(runner: Runner, d: dict) -> Runner:
+    """Reinstate a ``checkpoint_state`` dict into ``runner`` (instead of ``runner.start``)."""
+    dev = runner.solver.device
+
+    def put(x):
+        return None if x is None else x.to(dev)
+
+    host, nb = d["host"], d["nbrs"]
+    snap = Snapshot(s=ParticleState(**{k: put(v) for k, v in d["state"].items()}),
+                    nbrs=NeighborList(put(nb["idx"]), put(nb["count"]), put(nb["overflow"]), put(nb["order"]),
+                                      int(nb["max_neighbors"]), int(nb["cell_capacity"])),
+                    ref_pos=put(d["ref_pos"]), carry=Carry(**{k: put(v) for k, v in d["carry"].items()}),
+                    t=float(host["t"]), dt=float(host["dt"]), step_count=int(host["step_count"]),
+                    steps_run=int(host["steps_run"]), skin=float(host["skin"]))
+    runner.resume_from(snap)
+    runner.regrowths = int(host.get("regrowths", 0))
+    return runner
 
 
 def identity(cfg) -> dict:
@@ -51,7 +93,7 @@ def save(path: Path, runner, cfg, frames: int, last_t: float, last_step: int, ki
     d = {"format": FORMAT, "version": VERSION, "kind": kind, "identity": identity(cfg), "frames": int(frames),
          "last_checkpoint_t": float(last_t), "last_checkpoint_step": int(last_step),
          "n": int(runner.s.n), "dim": int(runner.s.dim),
-         "runner": runner.checkpoint_state(last_good=(kind == "last_good"))}
+         "runner": checkpoint_state(runner, last_good=(kind == "last_good"))}
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
         torch.save(d, f)

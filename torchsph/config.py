@@ -6,11 +6,16 @@ Top-level keys: device (cpu | cuda), dtype (float32 | float64), seed.
 """
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
 from omegaconf import MISSING
+
+from .errors import ConfigError
 
 
 @dataclass
@@ -29,8 +34,9 @@ class SolverConfig:
     neighbor_safety: float = 1.5  # capacity safety factor at allocation
     max_neighbors: Optional[int] = None  # None: sized from the initial state
     interactions: str = "auto"  # auto (fused where the scene's terms allow) | fused | pairs (torchsph.fused)
+    threads_per_row: int = 1  # threads of the fused CUDA kernels per neighbour row: 1, 2, 4, 8 or 16
     compile: str = "auto"  # torch.compile: auto (on for CUDA, off on CPUs) | true | false
-    compile_scope: str = "rhs"  # rhs (right-hand side + stage update) | step (the whole step) | auto (step for graphs on fused kernels)
+    compile_scope: str = "auto"  # auto (step where a step is one CUDA graph on the fused kernels, rhs elsewhere) | rhs (right-hand side + stage update) | step (the whole step)
     cuda_graphs: Optional[bool] = None  # replay the compiled step as a CUDA graph (None: on when compiled on CUDA)
     graph_rebuild: bool = True  # capture the neighbour rebuild in a graph too (cuda backend)
 
@@ -53,6 +59,7 @@ class RunConfig:
     max_steps: Optional[int] = None  # stop after this many steps (None: run to t_end)
     density_bounds: tuple[float, float] = (0.5, 2.0)  # allowed rho/rho0 for fluid particles
     traceback: bool = False  # print full Python tracebacks on errors
+    overwrite: bool = False  # allow a new run into an output folder that holds another run's results
 
 
 @dataclass
@@ -67,13 +74,17 @@ class Config:
 
 
 def conf_dir() -> Path:
-    """The folder of Hydra configs (``config.yaml`` and the groups): the source tree's top-level
-    ``conf/`` beside the package."""
-    return Path(__file__).resolve().parent.parent / "conf"
-
-
-class ConfigError(ValueError):
-    """A config value that cannot run; the message is one line for the user."""
+    """The folder of Hydra configs (``config.yaml`` and the groups): in a source tree (a checkout,
+    an editable install: ``pyproject.toml`` beside the package) its top-level ``conf/``; in an
+    installed package the copy the wheel carries, ``torchsph/conf`` (pyproject.toml maps it)."""
+    pkg = Path(__file__).resolve().parent
+    source = pkg.parent / "conf"
+    if (pkg.parent / "pyproject.toml").is_file() and (source / "config.yaml").is_file():
+        return source
+    if (pkg / "conf" / "config.yaml").is_file():
+        return pkg / "conf"
+    raise ConfigError(f"no Hydra configs: neither {source} (source tree) nor {pkg / 'conf'} (installed package) "
+                      f"holds config.yaml; reinstall torchsph")
 
 
 def require_positive(c, keys, prefix: str = "scene") -> None:
@@ -93,32 +104,105 @@ def require_resolution(c, lo: int, hi: int, key: str = "resolution") -> None:
         raise ConfigError(f"scene.{key}={v} is absurdly fine (over {hi})")
 
 
-def register_configs() -> None:
-    """Register the schemas with Hydra's ConfigStore (scene schemas register themselves)."""
-    from hydra.core.config_store import ConfigStore
+# the keys that set a scene's resolution: a scene has one of them, and a user who types another
+# most likely means that one (``scene.resolution=20`` on the dam break: ``scene.H_over_dx``)
+RESOLUTION_KEYS = ("resolution", "H_over_dx", "dx")
 
-    from .scenes import SCENES
 
-    cs = ConfigStore.instance()
-    cs.store(name="base_config", node=Config)
-    cs.store(group="solver", name="base_solver", node=SolverConfig)
-    cs.store(group="output", name="base_output", node=OutputConfig)
-    cs.store(group="run", name="base_run", node=RunConfig)
-    for name, (cfg_cls, _) in SCENES.items():
-        cs.store(group="scene", name=f"base_{name}", node=cfg_cls)
+def unknown_key_message(full_key: str, schema: type | None) -> str:
+    """One line for a key that the schema ``schema`` of its parent node lacks: the nearest existing
+    key (difflib; a resolution key for a resolution key), else the keys that exist."""
+    parent, _, key = full_key.rpartition(".")
+    where = f"{parent}." if parent else ""
+    names = [f.name for f in dataclasses.fields(schema)] if schema is not None else []
+    names = [n for n in names if n != "name"] or names
+    guess = difflib.get_close_matches(key, names, n=1, cutoff=0.6)
+    if not guess and key in RESOLUTION_KEYS:
+        guess = [n for n in names if n in RESOLUTION_KEYS][:1]
+    if not guess:
+        lower = {n.lower(): n for n in names}
+        guess = difflib.get_close_matches(key.lower(), list(lower), n=1, cutoff=0.6)
+        guess = [lower[g] for g in guess]
+    what = f"the {parent} config" if parent else "the top-level config"
+    if schema is not None and parent == "scene":
+        what = f"the {getattr(schema, 'name', parent)} scene's config"
+    hint = f"did you mean {where}{guess[0]}?" if guess else f"its keys are {', '.join(names)}"
+    return f"unknown key {full_key}: not in {what}; {hint} (python -m torchsph --help lists them)"
+
+
+def _walk(node, prefix: str):
+    """(full key, value) for every leaf below ``node``; ConfigError at the first key that the
+    typed schema of its parent node lacks (a key added with ``+key=`` included)."""
+    from omegaconf import DictConfig, ListConfig, OmegaConf
+
+    if isinstance(node, DictConfig):
+        schema = OmegaConf.get_type(node)
+        schema = schema if dataclasses.is_dataclass(schema) else None
+        allowed = {f.name for f in dataclasses.fields(schema)} if schema is not None else None
+        for k in node.keys():
+            full = f"{prefix}{k}"
+            if allowed is not None and k not in allowed:
+                raise ConfigError(unknown_key_message(full, schema))
+            if OmegaConf.is_missing(node, k):
+                continue
+            yield from _walk(node._get_node(k), full + ".")
+    elif isinstance(node, ListConfig):
+        for i in range(len(node)):
+            if not OmegaConf.is_missing(node, i):
+                yield from _walk(node._get_node(i), f"{prefix[:-1]}[{i}].")
+    else:
+        yield prefix[:-1], node._value() if hasattr(node, "_value") else node
+
+
+# scene coefficients that are magnitudes or switches by strength, wherever a scene has them:
+# negative values have no meaning (gravity is the magnitude g along -y / -z)
+NON_NEGATIVE_SCENE_KEYS = ("alpha", "beta", "alpha_u", "delta", "g", "smooth", "freeboard", "pulse_length",
+                           "tensile_epsilon", "damp_t_star", "damp_rate", "shifting", "p_background")
+MAX_FRAMES = 1_000_000  # output frames of one run: more is a mistyped t_end or frame_dt
+
+
+def check_keys_and_numbers(cfg) -> None:
+    """ConfigError for a key outside the typed schema (also one added with ``+key=``) and for a
+    number that is not finite (nan, inf), anywhere in the config: scene (material included),
+    solver, output, run and the top level."""
+    from omegaconf import OmegaConf
+
+    if not OmegaConf.is_config(cfg):
+        return
+    for key, value in _walk(cfg, ""):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{key} must be a finite number, got {value}")
+    scene = cfg.get("scene")
+    if scene is None or OmegaConf.is_missing(cfg, "scene"):
+        return
+    for k in NON_NEGATIVE_SCENE_KEYS:
+        v = scene.get(k) if k in scene and not OmegaConf.is_missing(scene, k) else None
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and v < 0:
+            raise ConfigError(f"scene.{k} must be >= 0, got {v}")
+    for k in ("tank", "obstacle_size"):
+        v = scene.get(k)
+        if v is not None and not all(isinstance(x, (int, float)) and x > 0 for x in v):
+            raise ConfigError(f"scene.{k} must be positive lengths (m), got {list(v)}")
+    t_end = scene.get("t_end")
+    frame_dt = cfg.output.get("frame_dt") or scene.get("frame_dt")
+    if isinstance(t_end, (int, float)) and isinstance(frame_dt, (int, float)) and t_end > 0 and frame_dt > 0:
+        if t_end / frame_dt > MAX_FRAMES:
+            raise ConfigError(f"scene.t_end={t_end} s with a frame every {frame_dt} s makes {t_end / frame_dt:.3g} "
+                              f"frames (over {MAX_FRAMES:,}): raise output.frame_dt or lower scene.t_end")
 
 
 def validate(cfg) -> None:
-    """Check the whole config before any particle is made; raises ConfigError with one line."""
+    """Check the config's settings (all but the scene's own checks, which need the scene registry:
+    ``torchsph.configure.validate`` checks the whole) before any particle is made; raises
+    ConfigError with one line."""
     import torch
+
+    check_keys_and_numbers(cfg)
 
     from .integrators import INTEGRATORS
     from .kernels import KERNELS
-    from .scenes import SCENES
 
     s = cfg.solver
-    if cfg.scene.name not in SCENES:
-        raise ConfigError(f"unknown scene {cfg.scene.name!r}; choose one of {sorted(SCENES)}")
     if s.kernel not in KERNELS:
         raise ConfigError(f"unknown kernel {s.kernel!r}; choose one of {sorted(KERNELS)}")
     if s.integrator not in INTEGRATORS:
@@ -136,6 +220,9 @@ def validate(cfg) -> None:
         raise ConfigError(f"solver.skin must be >= 0, got {s.skin}")
     if s.rebuild_every < 1:
         raise ConfigError(f"solver.rebuild_every must be >= 1, got {s.rebuild_every}")
+    if s.max_neighbors is not None and not s.max_neighbors >= 1:
+        raise ConfigError(f"solver.max_neighbors must be at least 1 (or null: sized from the initial state), "
+                          f"got {s.max_neighbors}")
     if s.dt is not None and not s.dt > 0:
         raise ConfigError(f"solver.dt must be positive (or null for adaptive), got {s.dt}")
     if cfg.dtype not in ("float32", "float64"):
@@ -166,4 +253,3 @@ def validate(cfg) -> None:
         raise ConfigError(f"run.max_steps must be at least 1 (or null), got {cfg.run.max_steps}")
     if not isinstance(cfg.run.resume, (bool, str)) or (isinstance(cfg.run.resume, str) and not cfg.run.resume.strip()):
         raise ConfigError(f"run.resume must be false, true, auto or a checkpoint path, got {cfg.run.resume!r}")
-    SCENES[cfg.scene.name][0].validate(cfg.scene)

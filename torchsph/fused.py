@@ -11,21 +11,22 @@
           A scene with any other term (energy, viscosity, tensile correction, ...) raises.
   auto    fused where the scene's terms are all covered, pairs otherwise (the default).
 
-The extension is built on first use with torch.utils.cpp_extension (CPU build on machines
-without CUDA, CUDA + CPU build for sm_90 and the visible GPUs otherwise), cached next to the
-neighbour extension (``$TORCHSPH_BUILD_DIR``). A failed build raises under ``fused`` and, under
-``auto``, warns once and uses the pair path.
+The ops (``csrc/interactions.cpp``: schema; ``interactions_cpu.cpp``, ``interactions_cuda.cu``
+over the shared row code of ``interactions.h``) are built on first use with torchsph.extensions
+(the CPU-only build on machines without CUDA, the CPU + CUDA build for sm_90 and the visible
+GPUs otherwise). A failed build raises under ``fused`` and, under ``auto``, warns once and uses
+the pair path. ``FusedWCSPH.threads_per_row`` (1, 2, 4, 8, 16; default 1) sets how many threads
+of the CUDA kernels share one neighbour row (the CPU walks each row whole).
 """
 from __future__ import annotations
 
-import os
-import threading
 import warnings
 from dataclasses import dataclass, field
 
 import torch
 
-from .cuda_ext import _CSRC, announced_build, build_directory, cuda_arch_env
+from . import extensions
+from .extensions import INTERACTIONS
 from .state import Rates
 from .terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient, StartupDamping
 from .walls import AdamiWalls
@@ -33,16 +34,15 @@ from .walls import AdamiWalls
 CONTINUITY, PRESSURE, AV, AV_WALLS, DD, DD_HYDRO, KGC, DD_LOCAL = 1, 2, 4, 8, 16, 32, 64, 128
 KERNEL_IDS = {"cubic_spline": 0, "wendland_c2": 1}
 SUPPORTED = (Continuity, PressureGradient, ArtificialViscosity, DensityDiffusion, Gravity, StartupDamping)
-_LOCK = threading.Lock()
-_OPS: dict[bool, object] = {}
+_FAKE_DONE: set[str] = set()
 
 
 def _fake_rates(pos, vel, rho, p, cs, m, ptype, idx, box, periodic, kernel, h, flags, alpha, beta, eps, delta, c0,
-                rho0, gravity):
+                rho0, gravity, threads_per_row=1):
     return torch.empty_like(rho), torch.empty_like(pos)
 
 
-def _fake_wall(pos, rho, p, ptype, idx, box, periodic, kernel, h, gravity):
+def _fake_wall(pos, rho, p, ptype, idx, box, periodic, kernel, h, gravity, threads_per_row=1):
     return torch.empty_like(rho)
 
 
@@ -51,45 +51,17 @@ def load(cuda: bool | None = None):
     ``adami_wall_pressure``). ``cuda`` None: the CUDA build when this torch has CUDA and a device."""
     if cuda is None:
         cuda = torch.version.cuda is not None and torch.cuda.is_available()
-    with _LOCK:
-        if cuda in _OPS:
-            return _OPS[cuda]
-        name = "torchsph_interactions" if cuda else "torchsph_interactions_cpu"
-        bdir = build_directory(cpu_only=not cuda, name=name)
-        verbose = os.environ.get("TORCHSPH_VERBOSE_BUILD", "") not in ("", "0")
-        decl = str(_CSRC / "interactions.cpp")
-        try:
-            with announced_build(bdir, name, f"{'CUDA' if cuda else 'CPU'} interaction extension"):
-                _build(bdir, cuda, decl, verbose)
-        except Exception as err:
-            raise RuntimeError(f"Building the torchsph interaction extension ({'CUDA' if cuda else 'CPU'}) in {bdir} "
-                               f"failed ({type(err).__name__}); rerun with TORCHSPH_VERBOSE_BUILD=1 to see the "
-                               "compiler output, or use solver.interactions=pairs.") from err
-        ns = "torchsph" if cuda else "torchsph_cpu"
-        lib = getattr(torch.ops, ns)
+    try:
+        ops = extensions.load(INTERACTIONS, cuda=cuda)
+    except RuntimeError as err:
+        raise RuntimeError(f"The torchsph interaction extension ({'CUDA' if cuda else 'CPU'}) cannot be used: {err} "
+                           "Or use solver.interactions=pairs.") from err
+    ns = INTERACTIONS.namespace(cuda)
+    if ns not in _FAKE_DONE:
         torch.library.register_fake(f"{ns}::wcsph_rates", _fake_rates)
         torch.library.register_fake(f"{ns}::adami_wall_pressure", _fake_wall)
-        _OPS[cuda] = lib
-        return lib
-
-
-def _build(bdir, cuda: bool, decl: str, verbose: bool) -> None:
-    from torch.utils.cpp_extension import load as cpp_load
-
-    if cuda:
-        with cuda_arch_env():
-            cpp_load(name="torchsph_interactions", sources=[decl, str(_CSRC / "interactions.cu")],
-                     build_directory=str(bdir), extra_cflags=["-O3"],
-                     extra_cuda_cflags=["-O3", "-lineinfo"], with_cuda=True, is_python_module=False,
-                     verbose=verbose)
-    else:
-        src = bdir / "interactions_cpu_only.cpp"
-        text = "#define TORCHSPH_CPU_ONLY 1\n" + (_CSRC / "interactions.cu").read_text()
-        if not src.exists() or src.read_text() != text:
-            src.write_text(text)
-        cpp_load(name="torchsph_interactions_cpu", sources=[decl, str(src)], build_directory=str(bdir),
-                 extra_cflags=["-O3", "-DTORCHSPH_CPU_ONLY=1", "-fopenmp"], with_cuda=False,
-                 is_python_module=False, verbose=verbose)
+        _FAKE_DONE.add(ns)
+    return ops
 
 
 class UnsupportedScene(ValueError):
@@ -114,6 +86,7 @@ class FusedWCSPH:
     gravity: tuple | None = None  # the Gravity term's g (added to dv/dt), None without it
     damping: StartupDamping | None = None  # added to dv/dt like gravity (no pair sum)
     walls: AdamiWalls | None = None
+    threads_per_row: int = 1  # threads of the CUDA kernels per neighbour row: 1, 2, 4, 8 or 16
     _g: dict = field(default_factory=dict, repr=False, compare=False)  # gravity on each (dtype, device)
 
     def gravity_tensor(self, like: torch.Tensor) -> torch.Tensor:
@@ -126,12 +99,15 @@ class FusedWCSPH:
         return g
 
     @classmethod
-    def from_scene(cls, scene, kernel_name: str, h: float) -> "FusedWCSPH":
+    def from_scene(cls, scene, kernel_name: str, h: float, threads_per_row: int = 1) -> "FusedWCSPH":
         dim = scene.dim
+        if threads_per_row not in (1, 2, 4, 8, 16):
+            raise ValueError(f"threads_per_row of the fused kernels must be 1, 2, 4, 8 or 16, got {threads_per_row!r}")
         if kernel_name not in KERNEL_IDS:
             raise UnsupportedScene(f"the fused kernel knows kernels {sorted(KERNEL_IDS)}, not {kernel_name!r}")
         kw = {"flags": 0, "kernel": KERNEL_IDS[kernel_name], "h": float(h), "box": tuple(scene.domain.length),
-              "periodic": tuple(int(bool(p)) for p in scene.domain.periodic), "dd_gravity": (0.0,) * dim}
+              "periodic": tuple(int(bool(p)) for p in scene.domain.periodic), "dd_gravity": (0.0,) * dim,
+              "threads_per_row": int(threads_per_row)}
         seen = set()
         for term in scene.terms:
             kind = type(term)
@@ -170,13 +146,16 @@ class FusedWCSPH:
         """(state with the wall pressure set, Rates) for state ``s`` on neighbour list ``nbrs`` at
         stage time ``t`` (s; only StartupDamping reads it)."""
         idx = nbrs.idx
-        if self.walls is not None:
-            p_w = ops.adami_wall_pressure(s.pos, s.rho, s.p, s.ptype, idx, list(self.box), list(self.periodic),
-                                          self.kernel, self.h, [float(x) for x in self.walls.gravity])
-            s = self.walls.finish(s, p_w)
-        drho, dv = ops.wcsph_rates(s.pos, s.vel, s.rho, s.p, s.cs, s.m, s.ptype, idx, list(self.box),
-                                   list(self.periodic), self.kernel, self.h, self.flags, self.alpha, self.beta, 0.01,
-                                   self.delta, self.c0, self.rho0, list(self.dd_gravity))
+        with extensions.profile_label("torchsph.interactions.fused"):
+            if self.walls is not None:
+                p_w = ops.adami_wall_pressure(s.pos, s.rho, s.p, s.ptype, idx, list(self.box), list(self.periodic),
+                                              self.kernel, self.h, [float(x) for x in self.walls.gravity],
+                                              self.threads_per_row)
+                s = self.walls.finish(s, p_w)
+            drho, dv = ops.wcsph_rates(s.pos, s.vel, s.rho, s.p, s.cs, s.m, s.ptype, idx, list(self.box),
+                                       list(self.periodic), self.kernel, self.h, self.flags, self.alpha, self.beta,
+                                       0.01, self.delta, self.c0, self.rho0, list(self.dd_gravity),
+                                       self.threads_per_row)
         if self.gravity is not None:
             dv = dv + (torch.tensor(self.gravity, dtype=dv.dtype, device=dv.device)
                        if torch.compiler.is_compiling() else self.gravity_tensor(dv))
@@ -185,18 +164,19 @@ class FusedWCSPH:
         return s, Rates(drho if self.flags & (CONTINUITY | DD) else None, dv)
 
 
-def resolve(mode: str, scene, kernel_name: str, h: float, device: torch.device):
-    """(FusedWCSPH, ops) for solver.interactions = fused | auto when it applies, else (None, None)."""
+def resolve(mode: str, scene, kernel_name: str, h: float, device: torch.device, threads_per_row: int = 1):
+    """(FusedWCSPH, ops, reason) for solver.interactions = fused | auto when it applies, else
+    (None, None, reason); ``reason`` says in a few words why that path was taken."""
     if mode not in ("auto", "fused", "pairs"):
         raise ValueError(f"solver.interactions must be auto, fused or pairs, got {mode!r}")
     if mode == "pairs":
-        return None, None
+        return None, None, "solver.interactions=pairs"
     try:
-        fused = FusedWCSPH.from_scene(scene, kernel_name, h)
-    except UnsupportedScene:
+        fused = FusedWCSPH.from_scene(scene, kernel_name, h, threads_per_row)
+    except UnsupportedScene as err:
         if mode == "fused":
             raise
-        return None, None
+        return None, None, str(err)
     cuda = device.type == "cuda"
     try:
         ops = load(cuda=cuda)
@@ -204,5 +184,6 @@ def resolve(mode: str, scene, kernel_name: str, h: float, device: torch.device):
         if mode == "fused":
             raise
         warnings.warn(f"{err} Using solver.interactions=pairs.", RuntimeWarning, stacklevel=2)
-        return None, None
-    return fused, ops
+        return None, None, f"the fused extension cannot be built ({str(err).strip().splitlines()[0]})"
+    return fused, ops, "the scene's terms are all covered by the fused kernel" if mode == "auto" else \
+        "solver.interactions=fused"

@@ -14,10 +14,40 @@ tvd_rk3: third-order TVD Runge-Kutta of Shu & Osher (1988):
 Stage nodes are t, t + dt and t + dt/2 (not t + dt/3, 2dt/3): what matters for time-dependent
 sources such as a beam pulse; the test suite checks third order on a non-autonomous ODE.
 euler: forward Euler, u1 = u0 + dt L(u0, t) (first order, for convergence studies).
+
+``advance`` and ``apply_eos`` are the stage update and the EOS closure that the solver passes
+to an integrator (bound to the scene's equation of state).
 """
 from __future__ import annotations
 
-from .state import EVOLVED, ParticleState
+from .state import EVOLVED, FLUID, ParticleState
+
+
+def advance(s: ParticleState, r, dt, eos) -> ParticleState:
+    """s + dt * L(s) on the evolved fields of fluid particles (walls keep theirs), then the EOS:
+    pos += dt vel, vel += dt dv_dt, rho += dt drho_dt, e += dt de_dt; p = eos.pressure(rho, e),
+    cs = eos.sound_speed(rho, e). ``r``: the Rates of s; ``dt`` a device scalar (s)."""
+    fluid = (s.ptype == FLUID).to(s.rho.dtype)
+    dtf = dt.to(s.rho.dtype) * fluid
+    ch = {"pos": s.pos + dtf[:, None] * s.vel}
+    ch["vel"] = s.vel + dtf[:, None] * r.dv_dt if r.dv_dt is not None else s.vel
+    ch["rho"] = s.rho + dtf * r.drho_dt if r.drho_dt is not None else s.rho
+    e = s.e
+    if e is not None and r.de_dt is not None:
+        e = e + dtf * r.de_dt
+    ch["e"] = e
+    ch["p"] = eos.pressure(ch["rho"], e)
+    ch["cs"] = eos.sound_speed(ch["rho"], e)
+    return s.replace(**ch)
+
+
+def apply_eos(s: ParticleState, eos) -> ParticleState:
+    """p and c from rho (and e): the EOS after an integrator's blend of stages (the density
+    clamped first to the EOS's ``rho_min`` where it has one)."""
+    rho_min = getattr(eos, "rho_min", None)
+    if rho_min is not None:
+        s = s.replace(rho=s.rho.clamp(min=rho_min))
+    return s.replace(p=eos.pressure(s.rho, s.e), cs=eos.sound_speed(s.rho, s.e))
 
 
 def blend(a: ParticleState, b: ParticleState, wa: float, wb: float) -> ParticleState:

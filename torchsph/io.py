@@ -28,7 +28,7 @@ import h5py
 import numpy as np
 
 from . import __version__
-from .config import ConfigError
+from .errors import ConfigError
 
 GROUP = "00000"
 

@@ -5,7 +5,8 @@ Contract: a kernel is a frozen object with
   ``dw_dr(r, h)``       dW/dr                                     [1/m^(dim+1)]
   ``grad_factor(r, h)`` (1/r) dW/dr, finite at r -> 0, so that
                         grad_i W_ij = grad_factor(r_ij) * r_ij     [1/m^(dim+2)]
-  ``support``           support radius in units of h (2 for both kernels here).
+  ``support``           support radius in units of h (2 for both kernels here);
+  ``name``              its name in ``KERNELS`` (``solver.kernel``).
 All functions take tensors ``r >= 0`` of any shape and a float ``h``; they are pure torch
 elementwise code (fusable by torch.compile) and vanish for r >= 2h.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
@@ -38,6 +40,7 @@ class CubicSpline:
     sigma_1 = 2/3, sigma_2 = 10/(7 pi), sigma_3 = 1/pi.
     """
 
+    name: ClassVar[str] = "cubic_spline"
     dim: int
     support: float = SUPPORT
 
@@ -74,6 +77,7 @@ class WendlandC2:
     d = 1:     W = alpha_1 / h   (1 - q/2)^3 (3/2 q + 1),   alpha_1 = 5/8
     """
 
+    name: ClassVar[str] = "wendland_c2"
     dim: int
     support: float = SUPPORT
 

@@ -15,8 +15,8 @@ A ``NeighborList`` holds, for positions *sorted by cell* (``pos[nbrs.order]``):
                           ``cell_capacity`` particles: the list is then incomplete, never
                           silently; the caller grows the capacity (``search.grow``) and redoes
   order    (N,)   int64   the permutation that sorts particles by cell: new i = old order[i]
-Every backend ("torch" here, "cuda" in torchsph.cuda_ext, "torch_cluster") returns this same
-structure; the neighbour *sets* agree, the order within a row may differ between backends.
+Every backend ("torch" here, "cuda" and "cpp" in torchsph.cuda_ext, "torch_cluster") returns this
+same structure; the neighbour *sets* agree, the order within a row may differ between backends.
 
 Particles outside the grid on non-periodic axes are clamped into the border cells. Clamping is
 monotone and 1-Lipschitz in cell index, so two particles closer than the cutoff always land in
@@ -196,18 +196,25 @@ def _round_up(x: float, multiple: int = 8) -> int:
 class NeighborSearch:
     """Builds neighbour lists of one backend; see the module docstring for the contract.
 
-    backend: "torch" (pure torch, any device), "cuda" (custom extension, CUDA tensors),
-    "torch_cluster" (torch_cluster.radius_graph, for comparison). Nothing falls back silently:
-    an unavailable backend raises at construction.
+    backend: "torch" (pure torch, any device), "cuda" (custom extension, CUDA tensors), "cpp"
+    (the same op's CPU build, CPU tensors), "torch_cluster" (torch_cluster.radius_graph, for
+    comparison). Nothing falls back silently: an unavailable backend raises at construction.
+    method: the implementation path of the cuda/cpp op (same results; for tests and benchmarks):
+    "auto"; "cuda": "direct" or "staged" row writes; "cpp": "sort" (no counting sort) or
+    "mirror" (a serial mirror of the CUDA pipeline). Other backends take "auto" only.
     """
 
     def __init__(self, domain: Domain, cutoff: float, backend: str = "torch", hash: str = "linear",
-                 safety: float = 1.5):
+                 safety: float = 1.5, method: str = "auto"):
+        allowed = _METHODS.get(backend, ("auto",))
+        if method not in allowed:
+            raise ValueError(f"neighbour backend {backend!r} has the methods {', '.join(allowed)}, not {method!r}")
         self.domain = domain
         self.cutoff = float(cutoff)
         self.grid = CellGrid.for_domain(domain, cutoff, hash)
         self.safety = float(safety)
         self.backend = backend
+        self.method = method
         self._impl = get_backend(backend)
 
     # -- allocate / update -------------------------------------------------------------------
@@ -268,6 +275,8 @@ def _torch_cluster_backend(search: NeighborSearch, pos: torch.Tensor, K: int, S:
 
 
 _BACKENDS = {"torch": _torch_backend, "torch_cluster": _torch_cluster_backend}
+_COMPILED = ("cuda", "cpp")  # the backends of torchsph.cuda_ext, built and loaded on first use
+_METHODS = {"cuda": ("auto", "direct", "staged"), "cpp": ("auto", "sort", "mirror")}
 
 
 def register_backend(name: str, fn) -> None:
@@ -276,14 +285,10 @@ def register_backend(name: str, fn) -> None:
 
 
 def get_backend(name: str):
-    if name == "cuda" and name not in _BACKENDS:
-        from . import cuda_ext  # registers "cuda"; raises a clear error when it cannot be built
+    if name in _COMPILED and name not in _BACKENDS:
+        from . import cuda_ext  # builds/loads the op; a clear RuntimeError when it cannot
 
-        cuda_ext.register()
-    if name == "cpp" and name not in _BACKENDS:
-        from . import cuda_ext  # the same kernels compiled as C++ for CPU tensors
-
-        cuda_ext.register_cpp()
+        _BACKENDS[name] = cuda_ext.backend(name)
     if name == "torch_cluster":
         try:
             import torch_cluster  # noqa: F401
@@ -291,7 +296,7 @@ def get_backend(name: str):
             raise RuntimeError("solver.neighbors=torch_cluster needs the torch-cluster package "
                                "(pip install torch-cluster; it builds from source)") from err
     if name not in _BACKENDS:
-        raise ValueError(f"unknown neighbour backend {name!r}; choose one of {sorted(set(_BACKENDS) | {'cuda', 'cpp'})}")
+        raise ValueError(f"unknown neighbour backend {name!r}; choose one of {sorted(set(_BACKENDS) | set(_COMPILED))}")
     return _BACKENDS[name]
 
 

@@ -37,16 +37,25 @@ def segment_average(s: ParticleState, field: torch.Tensor, start, end, kernel, h
 class ProbeRecorder:
     """Pressure at fixed points written to a CSV (columns ``time`` then the probe names, Pa),
     sampled whenever ``sample(s, t)`` is called with a time later than the last row (samples of
-    a chunk that is redone after a neighbour-list regrowth are not written twice)."""
+    a chunk that is redone after a neighbour-list regrowth are not written twice).
 
-    def __init__(self, path, probes, kernel, h: float):
+    ``resume_t``: continue a run restarted at that time (s): the rows of ``source`` (default
+    ``path``) up to it are kept and sampling goes on after it."""
+
+    def __init__(self, path, probes, kernel, h: float, resume_t: float | None = None, source=None):
         from .io import CSVWriter
 
         self.names = [name for name, _ in probes]
         self.points = torch.tensor([list(pt) for _, pt in probes], dtype=torch.float64)
         self.kernel, self.h = kernel, h
-        self.writer = CSVWriter(path, ["time"] + self.names)
-        self.last_t = -float("inf")
+        columns = ["time"] + self.names
+        if resume_t is None:
+            self.writer = CSVWriter(path, columns)
+            self.last_t = -float("inf")
+        else:
+            self.writer = CSVWriter(path, columns, resume=True, keep=lambda r: float(r["time"]) <= resume_t,
+                                    source=source)
+            self.last_t = resume_t
 
     def sample(self, s: ParticleState, t: float) -> None:
         if t <= self.last_t:

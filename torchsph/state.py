@@ -5,6 +5,7 @@ ParticleState fields (N particles, dim d):
   m (N,) kg, e (N,) J/kg specific internal energy or None when the scene has no energy equation,
   ptype (N,) int8 (FLUID 0, SOLID_WALL 1, LagrangeBench numbering), pid (N,) int64 original index.
 Rates: drho_dt (N,), dv_dt (N, d), de_dt (N,) or None.
+Carry: the scalars of the time-step loop, kept on the device (t, dt, step, flags, amax, bad_step).
 """
 from __future__ import annotations
 
@@ -81,3 +82,20 @@ class Rates:
             return a + b
 
         return Rates(add(self.drho_dt, other.drho_dt), add(self.dv_dt, other.dv_dt), add(self.de_dt, other.de_dt))
+
+
+@dataclass
+class Carry:
+    """Scalars of the loop, all device tensors: t, dt (float64, s), step (int64), flags (int64,
+    the bits of ``torchsph.errors``), amax (max |dv/dt| of the last step, m/s^2), bad_step (first
+    step that raised a flag, -1 while none did)."""
+
+    t: torch.Tensor
+    dt: torch.Tensor
+    step: torch.Tensor
+    flags: torch.Tensor
+    amax: torch.Tensor
+    bad_step: torch.Tensor
+
+    def clone(self) -> "Carry":
+        return Carry(*(x.clone() for x in (self.t, self.dt, self.step, self.flags, self.amax, self.bad_step)))

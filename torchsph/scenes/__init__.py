@@ -1,30 +1,111 @@
 """Scenes: short declarations of geometry, materials and the physics terms each one uses.
 
-A scene module defines a config dataclass (its Hydra schema, with ``name``, ``t_end`` and its
-resolution) and a builder ``build(cfg, solver_cfg) -> Scene``, registered with ``@register``.
+The contract of a scene (package scenes in this folder, user scenes in any module):
+
+- a config dataclass, its Hydra schema: fields ``name`` (default: the registered name) and
+  ``t_end`` (s), the scene's parameters with SI defaults, a class attribute ``dim: ClassVar[int]``,
+  a method ``spacing(self) -> float`` (the particle spacing dx in m, from the scene's resolution)
+  and a static method ``validate(c)`` raising ``torchsph.config.ConfigError`` with one line;
+- a builder ``build(c, d: Discretisation) -> Scene``, registered with ``@register(name, cfg_cls)``.
+
+Data flow one way: config -> ``discretise`` (dx from the scene, h and kernel from ``solver.h_over_dx``
+and ``solver.kernel``, once) -> builder -> ``Scene`` (which carries ``h`` and ``kernel``) -> solver
+-> output. Diagnostics and probes close over the scene's own ``h`` and ``kernel``.
 A scene lists only the terms it needs; nothing else is computed.
+
+Package scenes are the modules of this package (each one imported here, errors propagate); a
+user's scene is a module or file named on the command line (``scene=path/to/file.py`` or
+``scene=my_pkg.my_scene``, see ``resolve_scene_overrides`` and docs/scenes.md).
 """
 from __future__ import annotations
 
+import hashlib
+import importlib
+import importlib.util
+import math
+import pkgutil
+import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Optional
 
 import torch
 
+from ..config import ConfigError
 from ..domain import Domain
 from ..state import FLUID, SOLID_WALL, ParticleState
 
-SCENES: dict[str, tuple[type, Callable]] = {}
+SCENES: dict[str, tuple[type, Callable]] = {}  # name -> (config dataclass, builder)
+SCENE_MODULES: dict[str, str] = {}  # name -> the module that registered it
 
 
 def register(name: str, cfg_cls):
-    """Decorator: register ``build`` under ``name`` with its config schema ``cfg_cls``."""
+    """Decorator: register ``build`` under ``name`` with its config schema ``cfg_cls``.
+
+    Checks the contract at once (TypeError): ``cfg_cls.name`` defaults to ``name``, ``dim`` is set,
+    ``spacing`` and ``validate`` exist; a name registered by another module is an error."""
 
     def deco(build):
+        if getattr(cfg_cls, "name", None) != name:
+            raise TypeError(f"scene {name!r}: {cfg_cls.__name__}.name must default to {name!r}")
+        if getattr(cfg_cls, "dim", None) not in (1, 2, 3):
+            raise TypeError(f"scene {name!r}: {cfg_cls.__name__} needs a class attribute dim: ClassVar[int] (1, 2, 3)")
+        for method in ("spacing", "validate"):
+            if not callable(getattr(cfg_cls, method, None)):
+                raise TypeError(f"scene {name!r}: {cfg_cls.__name__} needs a method {method}() (see torchsph.scenes)")
+        origin = build.__module__
+        if name in SCENES and SCENE_MODULES[name] != origin:
+            raise TypeError(f"scene {name!r} is registered twice: by {SCENE_MODULES[name]} and by {origin}")
         SCENES[name] = (cfg_cls, build)
+        SCENE_MODULES[name] = origin
         return build
 
     return deco
+
+
+@dataclass(frozen=True)
+class Discretisation:
+    """How a scene is sampled, derived once from its resolution and the solver config
+    (``discretise``) and handed to its builder: particle spacing dx (m), smoothing length
+    h = solver.h_over_dx dx (m), the kernel (``torchsph.kernels``, of dimension ``dim``), and the
+    time-step facts a scene's own terms may scale with: the acoustic CFL number and the integrator's
+    right-hand-side evaluations per step (``stages``; a boundary hook runs once per stage)."""
+
+    dim: int
+    dx: float
+    h: float
+    kernel: object
+    cfl: float
+    stages: int
+
+    def w(self, r: float) -> float:
+        """Kernel value W(r, h) (1/m^dim) at distance r (m), e.g. W(dx) for the tensile correction."""
+        return float(self.kernel.w(torch.tensor(r, dtype=torch.float64), self.h))
+
+
+def discretise(c, solver_cfg) -> Discretisation:
+    """The Discretisation of scene config ``c`` (its ``dim`` and ``spacing()``) under ``solver_cfg``
+    (``kernel``, ``h_over_dx``, ``cfl``, ``integrator``)."""
+    from ..integrators import make_integrator
+    from ..kernels import make_kernel
+
+    dx = float(c.spacing())
+    if not (dx > 0 and math.isfinite(dx)):
+        raise ConfigError(f"scene {c.name!r}: its resolution gives the particle spacing dx={dx} m (must be > 0)")
+    dim = type(c).dim
+    h = float(solver_cfg.h_over_dx) * dx
+    return Discretisation(dim=dim, dx=dx, h=h, kernel=make_kernel(str(solver_cfg.kernel), dim),
+                          cfl=float(solver_cfg.cfl), stages=int(make_integrator(str(solver_cfg.integrator))[1]))
+
+
+def make_scene(scene_cfg, solver_cfg) -> "Scene":
+    """Build the registered scene of ``scene_cfg`` (a dataclass or its OmegaConf node, validated)."""
+    from omegaconf import OmegaConf
+
+    c = OmegaConf.to_object(scene_cfg) if OmegaConf.is_config(scene_cfg) else scene_cfg
+    if c.name not in SCENES:
+        raise ConfigError(f"unknown scene {c.name!r}; choose one of {sorted(SCENES)}")
+    return SCENES[c.name][1](c, discretise(c, solver_cfg))
 
 
 @dataclass
@@ -34,6 +115,8 @@ class Scene:
     name: str
     dim: int
     dx: float  # particle spacing (m)
+    h: float  # smoothing length (m): the solver's, and what diagnostics and probes interpolate with
+    kernel: object  # the SPH kernel (torchsph.kernels) of dimension dim
     domain: Domain  # box of the cell grid (m); particles outside are flagged as lost
     state: ParticleState
     eos: object
@@ -81,24 +164,168 @@ def make_state(fluid_pos: torch.Tensor, fluid_rho: torch.Tensor, eos, dx: float,
 
 
 def check_no_overlap(fluid: torch.Tensor, walls: torch.Tensor, dx: float) -> None:
-    """Raise when a fluid particle sits closer than dx/2 to a wall particle (overlapping geometry)."""
-    if walls is None or walls.shape[0] == 0:
+    """Raise when a fluid particle sits closer than dx/2 to a wall particle (overlapping geometry).
+
+    Linear time on a cell grid of side r = dx/2 over the walls' box grown by one cell: the fluid
+    particles in that box are sorted by cell key, and each wall particle is compared with the fluid
+    particles of its own and the 3^dim - 1 adjacent cells (start and end of each cell by
+    ``searchsorted``), which hold every fluid particle within r of it. Fluid outside the box is
+    farther than r from every wall. Work: one sort of the fluid keys, then
+    O(N_wall 3^dim m) distances, m the largest number of fluid particles in one cell.
+    """
+    if walls is None or walls.shape[0] == 0 or fluid.shape[0] == 0:
         return
-    for chunk in torch.split(fluid, 4096):
-        d = torch.cdist(chunk, walls).min(dim=1).values
-        if bool((d < 0.5 * dx).any()):
-            raise ValueError("fluid and wall particles overlap: the fluid block must lie inside the tank")
+    r = 0.5 * dx
+    dim = fluid.shape[1]
+    lo = walls.min(dim=0).values - r  # wall cells are 1 .. shape - 2 on every axis
+    shape = torch.floor((walls.max(dim=0).values - lo) / r).long() + 2
+    stride = torch.ones(dim, dtype=torch.long)
+    for d in range(dim - 2, -1, -1):
+        stride[d] = stride[d + 1] * shape[d + 1]
+    keys, index = [], []
+    for start, chunk in zip(range(0, fluid.shape[0], 1 << 20), torch.split(fluid, 1 << 20)):
+        c = torch.floor((chunk - lo) / r).long()
+        inside = ((c >= 0) & (c < shape)).all(dim=1)
+        keys.append((c[inside] * stride).sum(dim=1))
+        index.append(torch.nonzero(inside).squeeze(1) + start)
+    key_f, index = torch.cat(keys), torch.cat(index)
+    if key_f.numel() == 0:
+        return
+    key_f, order = torch.sort(key_f)
+    near = fluid[index[order]]
+    occupancy = int(torch.unique_consecutive(key_f, return_counts=True)[1].max())
+    cell_w = torch.floor((walls - lo) / r).long()
+    for off in torch.cartesian_prod(*[torch.tensor([-1, 0, 1])] * dim).reshape(-1, dim):
+        key = ((cell_w + off) * stride).sum(dim=1)
+        first = torch.searchsorted(key_f, key)
+        last = torch.searchsorted(key_f, key, right=True)
+        for k in range(occupancy):
+            j = first + k
+            ok = j < last
+            if not bool(ok.any()):
+                break
+            d = torch.linalg.vector_norm(walls[ok] - near[j[ok]], dim=1)
+            if bool((d < r).any()):
+                raise ValueError("fluid and wall particles overlap: the fluid block must lie inside the tank")
 
 
-def _load_all():
-    from . import dam_break  # noqa: F401
+@dataclass(frozen=True)
+class Tank:
+    """Water at rest in a tank of dummy-particle walls (``water_tank``)."""
 
-    for mod in ("pressure_wave", "taylor_green", "poiseuille", "hydrostatic", "shock_tube", "dam_break_3d"):
+    state: ParticleState  # fluid rows first, then the wall rows
+    fluid: torch.Tensor  # (N_f, dim) fluid positions (m)
+    walls: torch.Tensor  # (N_w, dim) wall positions (m), tank walls then any extra solids
+    layers: int  # wall layers
+    gravity: tuple  # (0, ..., -g) along the last axis (m/s^2)
+    boundary: object  # AdamiWalls with that gravity
+    pad: float  # (layers + 2) dx: the margin (m) of a domain box around the tank
+
+
+def water_tank(d: Discretisation, eos, water: tuple, tank: tuple, *, rho0: float, g: float, open_top: bool = True,
+               min_layers: int = 3, solids: torch.Tensor | None = None) -> Tank:
+    """The opening every tank scene shares: a block of water at rest in a tank.
+
+    ``water`` and ``tank`` are boxes ``(lo, hi)`` (m; the last axis is up). Wall layers: enough
+    for a full kernel support 2h next to a wall, at least ``min_layers`` (geometry.wall_layers);
+    fluid on the cell-centred lattice of the water box, walls around the tank box (top open with
+    ``open_top``) followed by ``solids`` (extra fixed wall particles, e.g. an obstacle); checked
+    for overlap. Hydrostatic start: p = rho0 g (z_s - z), z_s the top of the water box, fluid
+    density rho = EOS^-1(p), walls at rho0, masses rho dx^dim. Adami walls with g = (0, ..., -g)."""
+    from ..geometry import lattice, tank_walls, wall_layers
+    from ..walls import AdamiWalls
+
+    layers = wall_layers(d.h, d.dx, min_layers)
+    fluid = lattice(water[0], water[1], d.dx)
+    walls = tank_walls(tank[0], tank[1], d.dx, layers=layers, open_top=open_top)
+    if solids is not None:
+        walls = torch.cat([walls, solids])
+    check_no_overlap(fluid, walls, d.dx)
+    p_hydro = rho0 * g * (water[1][-1] - fluid[:, -1])
+    state = make_state(fluid, eos.density(p_hydro), eos, d.dx, walls, rho0=rho0)
+    gravity = (0.0,) * (d.dim - 1) + (-g,)
+    return Tank(state=state, fluid=fluid, walls=walls, layers=layers, gravity=gravity,
+                boundary=AdamiWalls(eos=eos, gravity=gravity), pad=(layers + 2) * d.dx)
+
+
+# -- discovery ---------------------------------------------------------------------------------
+def _load_package_scenes() -> None:
+    """Import every module of this package; each registers its scene(s). Errors propagate."""
+    for mod in pkgutil.iter_modules(__path__):
+        importlib.import_module(f"{__name__}.{mod.name}")
+
+
+def load_scene_module(spec: str) -> list[str]:
+    """Import a user's scene module and return the scene names it registered.
+
+    ``spec`` is a path to a ``.py`` file (imported once per resolved path) or a dotted module name
+    importable from ``sys.path``. ConfigError when it cannot be found, fails to import, or
+    registers no scene."""
+    if spec.endswith(".py"):
+        path = Path(spec).expanduser().resolve()
+        if not path.is_file():
+            raise ConfigError(f"scene file {spec} does not exist")
+        modname = f"torchsph_user_scene_{path.stem}_{hashlib.sha1(str(path).encode()).hexdigest()[:8]}"
+        module = sys.modules.get(modname)
+        if module is None:
+            loader_spec = importlib.util.spec_from_file_location(modname, path)
+            module = importlib.util.module_from_spec(loader_spec)
+            sys.modules[modname] = module  # dataclasses and OmegaConf resolve annotations through it
+            try:
+                loader_spec.loader.exec_module(module)
+            except Exception as err:
+                del sys.modules[modname]
+                raise ConfigError(f"importing the scene file {spec} failed: {type(err).__name__}: {err}") from err
+    else:
         try:
-            __import__(f"{__name__}.{mod}")
-        except ModuleNotFoundError as err:  # a scene module not written yet
-            if err.name != f"{__name__}.{mod}":
-                raise
+            module = importlib.import_module(spec)
+        except ModuleNotFoundError as err:
+            if err.name and spec.startswith(err.name):
+                raise ConfigError(f"no scene {spec!r}: neither a scene in conf/scene nor an importable module "
+                                  f"(choose one of {sorted(SCENES)}, or name a .py file)") from err
+            raise ConfigError(f"importing the scene module {spec} failed: {err}") from err
+        except Exception as err:
+            raise ConfigError(f"importing the scene module {spec} failed: {type(err).__name__}: {err}") from err
+    names = [n for n, origin in SCENE_MODULES.items() if origin == module.__name__]
+    if not names:
+        raise ConfigError(f"{spec} registers no scene (decorate its builder with @torchsph.scenes.register)")
+    return names
 
 
-_load_all()
+def _is_module_spec(choice: str) -> bool:
+    return "(" not in choice and (choice.endswith(".py") or any(ch in choice for ch in "./:"))
+
+
+def scene_name(choice: str) -> str:
+    """The registered scene name for a command-line choice: a package scene name unchanged, or a
+    user module ``SPEC`` / ``SPEC:NAME`` (``load_scene_module``; NAME picks one of several)."""
+    if choice in SCENES or not _is_module_spec(choice):
+        return choice
+    spec, pick = choice, None
+    if ":" in choice and not choice.endswith(".py"):
+        spec, pick = choice.rsplit(":", 1)
+    names = load_scene_module(spec)
+    if pick is not None:
+        if pick not in names:
+            raise ConfigError(f"{spec} registers no scene {pick!r}; it registers {', '.join(names)}")
+        return pick
+    if len(names) > 1:
+        raise ConfigError(f"{spec} registers several scenes ({', '.join(names)}): choose one with scene={spec}:NAME")
+    return names[0]
+
+
+def resolve_scene_overrides(overrides: list[str]) -> list[str]:
+    """Command-line overrides with every user scene choice ``scene=SPEC[:NAME]`` (also inside a
+    sweep's comma list) replaced by its registered name, after importing the module, so that
+    Hydra composes it like a package scene (``configure.register_configs`` then stores its schema).
+    Call before ``register_configs`` and composition."""
+    out = []
+    for o in overrides:
+        key, sep, value = o.partition("=")
+        if sep and key == "scene":
+            o = "scene=" + ",".join(scene_name(v) for v in value.split(","))
+        out.append(o)
+    return out
+
+
+_load_package_scenes()

@@ -6,7 +6,7 @@ artificial viscosity (alpha = 0.01) and density diffusion (delta = 0.1), dummy-p
 energy equation. The pressure term has the kernel-gradient correction (``kernel_correction``), and
 the water holds no tension (``tension=false``: p >= 0, rho >= rho0, as a free-surface liquid at
 ambient pressure; it removes the drag that a stretched tip otherwise feels): together they halve
-the surge-front lag at H/dx = 40 (docs/validation_dam_break.md). ``scene.kernel_correction=false
+the surge-front lag at H/dx = 40 (results/validation/validation_dam_break.md). ``scene.kernel_correction=false
 scene.tension=true scene.alpha=0.02`` is the plain delta-SPH of the earlier runs.
 The fluid starts at rest in hydrostatic equilibrium, p = rho0 g (H - y).
 
@@ -19,16 +19,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 from ..config import ConfigError, require_positive
 from ..domain import Domain
 from ..eos import Tait
-from ..geometry import lattice, tank_walls, wall_layers
 from ..probes import segment_average
 from ..state import FLUID
 from ..terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
-from ..walls import AdamiWalls
-from . import Scene, check_no_overlap, make_state, register
+from . import Discretisation, Scene, register, water_tank
 
 P1_HEIGHT = 0.267  # probe P1 height / H (Buchner 2002: 0.16 m for H = 0.6 m)
 P1_HALF_SEGMENT = 0.025  # half height of the averaging segment / H
@@ -37,8 +36,9 @@ P1_HALF_SEGMENT = 0.025  # half height of the averaging segment / H
 @dataclass
 class DamBreakConfig:
     name: str = "dam_break"
+    dim: ClassVar[int] = 2
     H_over_dx: float = 40.0  # resolution: column height / particle spacing
-    t_end: float = 0.7  # s
+    t_end: float = 1.0  # s (t* = 3.1: past the impact on the right wall, t* ~ 2.4)
     H: float = 1.0  # water column height (m)
     column_length: float = 2.0  # m
     tank_length: float = 5.366  # m
@@ -53,6 +53,9 @@ class DamBreakConfig:
     tension: bool = False  # False: no tension, p = max(p, 0) and rho = max(rho, rho0) after each stage
     wall_layers: int = 3
     frame_dt: float = 0.01  # s
+
+    def spacing(self) -> float:
+        return self.H / self.H_over_dx
 
     @staticmethod
     def validate(c) -> None:
@@ -70,18 +73,12 @@ class DamBreakConfig:
 
 
 @register("dam_break", DamBreakConfig)
-def build(c: DamBreakConfig, solver) -> Scene:
-    dx = c.H / c.H_over_dx
-    h = solver.h_over_dx * dx
-    layers = wall_layers(h, dx, c.wall_layers)
+def build(c: DamBreakConfig, d: Discretisation) -> Scene:
     eos = Tait(rho0=c.rho0, c0=c.c0, gamma=c.gamma, p_min=None if c.tension else 0.0,
                rho_min=None if c.tension else c.rho0)
-    fluid = lattice((0.0, 0.0), (c.column_length, c.H), dx)
-    walls = tank_walls((0.0, 0.0), (c.tank_length, c.tank_height), dx, layers=layers, open_top=True)
-    check_no_overlap(fluid, walls, dx)
-    p_hydro = c.rho0 * c.g * (c.H - fluid[:, 1])
-    state = make_state(fluid, eos.density(p_hydro), eos, dx, walls, rho0=c.rho0)
-    g = (0.0, -c.g)
+    tank = water_tank(d, eos, ((0.0, 0.0), (c.column_length, c.H)), ((0.0, 0.0), (c.tank_length, c.tank_height)),
+                      rho0=c.rho0, g=c.g, min_layers=c.wall_layers)
+    g = tank.gravity
     terms = (
         Continuity(),
         PressureGradient(kernel_correction=c.kernel_correction),
@@ -89,23 +86,24 @@ def build(c: DamBreakConfig, solver) -> Scene:
         DensityDiffusion(delta=c.delta, c0=c.c0, rho0=c.rho0, gravity=g),
         Gravity(g),
     )
-    pad = (layers + 2) * dx
+    pad = tank.pad
     # open top: spray from the run-up jet may rise above the walls (at H/dx = 80 it passes 3 H at
     # t* = 4.35) and falls back; the domain box (cell grid, LOST check) extends to twice the wall height
     domain = Domain((-pad, -pad), (c.tank_length + pad, 2.0 * c.tank_height + pad))
     L, H = c.tank_length, c.H
 
-    def diagnostics(s, t, kernel, h):
+    def diagnostics(s, t):
         fluid_x = s.pos[s.ptype == FLUID, 0]
         y0, y1 = (P1_HEIGHT - P1_HALF_SEGMENT) * H, (P1_HEIGHT + P1_HALF_SEGMENT) * H
         return {"front_x": float(fluid_x.max()),
-                "p_wall_P1": segment_average(s, s.p, (L, y0), (L, y1), kernel, h)}
+                "p_wall_P1": segment_average(s, s.p, (L, y0), (L, y1), d.kernel, d.h)}
 
     def plots(outdir, scene):
         from ..plots import dam_break_plots
 
         dam_break_plots(outdir, c)
 
-    return Scene(name="dam_break", dim=2, dx=dx, domain=domain, state=state, eos=eos, terms=terms,
-                 boundary=AdamiWalls(eos=eos, gravity=g), t_end=c.t_end, frame_dt=c.frame_dt, rho0=c.rho0,
-                 diagnostics=diagnostics, plots=plots, meta={"H": H, "g": c.g})
+    return Scene(name="dam_break", dim=2, dx=d.dx, h=d.h, kernel=d.kernel, domain=domain, state=tank.state, eos=eos,
+                 terms=terms, boundary=tank.boundary, t_end=c.t_end, frame_dt=c.frame_dt, rho0=c.rho0,
+                 diagnostics=diagnostics, plots=plots, meta={"H": H, "g": c.g,
+                                                          "expected_speed": math.sqrt(2.0 * c.g * H)})

@@ -20,18 +20,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
 from ..config import ConfigError, require_positive, require_resolution
 from ..domain import Domain
 from ..eos import Tait
-from ..geometry import lattice, tank_walls, wall_layers
+from ..geometry import lattice
 from ..probes import interpolate
 from ..state import FLUID
 from ..terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
-from ..walls import AdamiWalls
-from . import Scene, check_no_overlap, make_state, register
+from . import Discretisation, Scene, register, water_tank
 
 PROBES = {"P1": (2.42, 0.0, 0.021), "P3": (2.42, 0.0, 0.101)}
 
@@ -39,6 +39,7 @@ PROBES = {"P1": (2.42, 0.0, 0.021), "P3": (2.42, 0.0, 0.101)}
 @dataclass
 class DamBreak3DConfig:
     name: str = "dam_break_3d"
+    dim: ClassVar[int] = 3
     resolution: int = 20  # particles across H = 0.55 m
     t_end: float = 1.5  # s (t* = 6.3)
     H: float = 0.55
@@ -56,6 +57,9 @@ class DamBreak3DConfig:
     roof: bool = True  # wall particles over the tank at z = tank[2] (false: open top, spray can leave)
     frame_dt: float = 0.02
 
+    def spacing(self) -> float:
+        return self.H / self.resolution
+
     @staticmethod
     def validate(c) -> None:
         require_resolution(c, 3, 1000)
@@ -65,35 +69,29 @@ class DamBreak3DConfig:
 
 
 @register("dam_break_3d", DamBreak3DConfig)
-def build(c: DamBreak3DConfig, solver) -> Scene:
-    H = c.H
-    dx = H / c.resolution
-    h = solver.h_over_dx * dx
-    layers = wall_layers(h, dx)
+def build(c: DamBreak3DConfig, d: Discretisation) -> Scene:
+    H, dx = c.H, d.dx
     Lx, Ly, Lz = c.tank
     c0 = c.c0_factor * math.sqrt(c.g * H)
     eos = Tait(rho0=c.rho0, c0=c0, gamma=c.gamma)
-    fluid = lattice((0.0, -0.5 * Ly, 0.0), (c.column_length, 0.5 * Ly, H), dx)
-    walls = tank_walls((0.0, -0.5 * Ly, 0.0), (Lx, 0.5 * Ly, Lz), dx, layers=layers, open_top=not c.roof)
     ox, oy, oz = c.obstacle_size
     obstacle = lattice((c.obstacle_x - 0.5 * ox, -0.5 * oy, 0.0), (c.obstacle_x + 0.5 * ox, 0.5 * oy, oz), dx)
-    walls = torch.cat([walls, obstacle])
-    check_no_overlap(fluid, walls, dx)
-    p_hydro = c.rho0 * c.g * (H - fluid[:, 2])
-    state = make_state(fluid, eos.density(p_hydro), eos, dx, walls, rho0=c.rho0)
-    g = (0.0, 0.0, -c.g)
+    tank = water_tank(d, eos, ((0.0, -0.5 * Ly, 0.0), (c.column_length, 0.5 * Ly, H)),
+                      ((0.0, -0.5 * Ly, 0.0), (Lx, 0.5 * Ly, Lz)), rho0=c.rho0, g=c.g, open_top=not c.roof,
+                      solids=obstacle)
+    g = tank.gravity
     terms = (Continuity(), PressureGradient(kernel_correction=c.kernel_correction), ArtificialViscosity(alpha=c.alpha),
              DensityDiffusion(delta=c.delta, c0=c0, rho0=c.rho0, gravity=g), Gravity(g))
-    pad = (layers + 2) * dx
+    pad = tank.pad
     # open top: headroom for spray above the walls (see dam_break.py); with the roof none is needed
     domain = Domain((-pad, -0.5 * Ly - pad, -pad), (Lx + pad, 0.5 * Ly + pad, (1.0 if c.roof else 2.0) * Lz + pad))
     pts = torch.tensor(list(PROBES.values()), dtype=torch.float64)
 
-    def diagnostics(s, t, kernel, hh):
-        pp = interpolate(s, s.p, pts.to(s.pos), kernel, hh)
+    def diagnostics(s, t):
+        pp = interpolate(s, s.p, pts.to(s.pos), d.kernel, d.h)
         return {"front_x": float(s.pos[s.ptype == FLUID, 0].max()),
                 **{f"p_{k}": float(v) for k, v in zip(PROBES, pp)}}
 
-    return Scene(name="dam_break_3d", dim=3, dx=dx, domain=domain, state=state, eos=eos, terms=terms,
-                 boundary=AdamiWalls(eos=eos, gravity=g), t_end=c.t_end, frame_dt=c.frame_dt, rho0=c.rho0,
+    return Scene(name="dam_break_3d", dim=3, dx=dx, h=d.h, kernel=d.kernel, domain=domain, state=tank.state, eos=eos,
+                 terms=terms, boundary=tank.boundary, t_end=c.t_end, frame_dt=c.frame_dt, rho0=c.rho0,
                  diagnostics=diagnostics, meta={"H": H, "g": c.g, "resolution": c.resolution})

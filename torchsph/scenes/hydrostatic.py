@@ -22,20 +22,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import ClassVar, Optional
 
 import torch
 
 from ..config import ConfigError, require_positive, require_resolution
 from ..domain import Domain
 from ..eos import Tait
-from ..geometry import lattice, tank_walls, wall_layers
 from ..probes import interpolate
 from ..state import FLUID
 from ..terms import HYDROSTATIC_FORMS, ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient, \
     StartupDamping
-from ..walls import AdamiWalls
-from . import Scene, check_no_overlap, make_state, register
+from . import Discretisation, Scene, register, water_tank
 
 PROBE_Y = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)  # / H
 
@@ -43,6 +41,7 @@ PROBE_Y = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)  # / H
 @dataclass
 class HydrostaticConfig:
     name: str = "hydrostatic"
+    dim: ClassVar[int] = 2
     resolution: int = 20  # particles across H
     t_end: float = 3.193  # s (t* = 10 for H = 1 m)
     t_star_end: Optional[float] = None  # t sqrt(g/H) at the end, overrides t_end (long version: 100)
@@ -66,6 +65,9 @@ class HydrostaticConfig:
     damp_t_star: float = 0.0
     damp_rate: float = 1.0
 
+    def spacing(self) -> float:
+        return self.H / self.resolution
+
     @staticmethod
     def validate(c) -> None:
         require_resolution(c, 4, 4000)
@@ -81,21 +83,14 @@ class HydrostaticConfig:
 
 
 @register("hydrostatic", HydrostaticConfig)
-def build(c: HydrostaticConfig, solver) -> Scene:
+def build(c: HydrostaticConfig, d: Discretisation) -> Scene:
     H, W = c.H, c.width
-    dx = H / c.resolution
-    h = solver.h_over_dx * dx
-    layers = wall_layers(h, dx)
     tscale = math.sqrt(H / c.g)
     t_end = c.t_star_end * tscale if c.t_star_end is not None else c.t_end
     c0 = c.c0_factor * math.sqrt(c.g * H)
     eos = Tait(rho0=c.rho0, c0=c0, gamma=c.gamma, p_min=c.p_min)
-    fluid = lattice((0.0, 0.0), (W, H), dx)
-    walls = tank_walls((0.0, 0.0), (W, H + c.freeboard), dx, layers=layers, open_top=True)
-    check_no_overlap(fluid, walls, dx)
-    p_hydro = c.rho0 * c.g * (H - fluid[:, 1])
-    state = make_state(fluid, eos.density(p_hydro), eos, dx, walls, rho0=c.rho0)
-    g = (0.0, -c.g)
+    tank = water_tank(d, eos, ((0.0, 0.0), (W, H)), ((0.0, 0.0), (W, H + c.freeboard)), rho0=c.rho0, g=c.g)
+    state, g = tank.state, tank.gravity
     terms = [Continuity(), PressureGradient(kernel_correction=c.kernel_correction)]
     if c.alpha > 0:
         terms.append(ArtificialViscosity(alpha=c.alpha))
@@ -104,7 +99,7 @@ def build(c: HydrostaticConfig, solver) -> Scene:
     terms.append(Gravity(g))
     if c.damp_t_star > 0 and c.damp_rate > 0:
         terms.append(StartupDamping(xi0=c.damp_rate / tscale, t_damp=c.damp_t_star * tscale))
-    pad = (layers + 2) * dx
+    pad = tank.pad
     domain = Domain((-pad, -pad), (W + pad, H + c.freeboard + pad))
     mass = float(state.m[state.ptype == FLUID].sum())
     pref = c.rho0 * c.g * H
@@ -119,11 +114,11 @@ def build(c: HydrostaticConfig, solver) -> Scene:
     def weight_pressure(d):
         return c.g * c.rho0 * ((1.0 + a_t * d) ** k_t - 1.0) / (a_t * k_t)
 
-    def diagnostics(s, t, kernel, hh):
+    def diagnostics(s, t):
         fl = s.ptype == FLUID
         pts = torch.tensor([[0.5 * W, yy * H] for yy in PROBE_Y], dtype=s.pos.dtype, device=s.pos.device)
         p_exact = c.rho0 * c.g * (H - pts[:, 1])
-        pp = interpolate(s, s.p, pts, kernel, hh)
+        pp = interpolate(s, s.p, pts, d.kernel, d.h)
         y = s.pos[fl, 1]
         deep = y < 0.8 * H
         ph = c.rho0 * c.g * (H - y)
@@ -138,6 +133,6 @@ def build(c: HydrostaticConfig, solver) -> Scene:
                 "p_err_max": float(((s.p[fl] - ph).abs()[deep]).max() / pref), "n_outside": int(out.sum()),
                 "ke_norm": ke / (mass * c.g * H)}
 
-    return Scene(name="hydrostatic", dim=2, dx=dx, domain=domain, state=state, eos=eos, terms=tuple(terms),
-                 boundary=AdamiWalls(eos=eos, gravity=g), t_end=t_end, frame_dt=c.frame_t_star * tscale,
+    return Scene(name="hydrostatic", dim=2, dx=d.dx, h=d.h, kernel=d.kernel, domain=domain, state=state, eos=eos,
+                 terms=tuple(terms), boundary=tank.boundary, t_end=t_end, frame_dt=c.frame_t_star * tscale,
                  rho0=c.rho0, diagnostics=diagnostics, meta={"H": H, "g": c.g, "resolution": c.resolution})

@@ -14,6 +14,7 @@ particles; the error metric), ``profile_l2`` = RMS of the same.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -26,12 +27,13 @@ from ..geometry import lattice, wall_layers
 from ..state import FLUID
 from ..terms import Continuity, Gravity, LaminarViscosity, PressureGradient
 from ..walls import AdamiWalls
-from . import Scene, make_state, register
+from . import Discretisation, Scene, make_state, register
 
 
 @dataclass
 class PoiseuilleConfig:
     name: str = "poiseuille"
+    dim: ClassVar[int] = 2
     resolution: int = 40  # fluid particles across d
     t_end: float = 0.1  # s (Morris's plots: 0.0225, 0.045, 0.1125 s, steady ~ 1 s)
     d: float = 1e-3  # m
@@ -43,6 +45,9 @@ class PoiseuilleConfig:
     no_slip: bool = True  # Adami wall-velocity extrapolation in the viscous term
     frame_dt: float = 0.01  # s
 
+    def spacing(self) -> float:
+        return self.d / self.resolution
+
     @staticmethod
     def validate(c) -> None:
         require_resolution(c, 6, 4000)
@@ -52,11 +57,9 @@ class PoiseuilleConfig:
 
 
 @register("poiseuille", PoiseuilleConfig)
-def build(c: PoiseuilleConfig, solver) -> Scene:
-    d = c.d
-    dx = d / c.resolution
-    h = solver.h_over_dx * dx
-    layers = wall_layers(h, dx)
+def build(c: PoiseuilleConfig, disc: Discretisation) -> Scene:
+    d, dx = c.d, disc.dx
+    layers = wall_layers(disc.h, dx)
     u_max = c.F * d * d / (8.0 * c.nu)
     c0 = u_max / c.mach
     eos = Tait(rho0=c.rho0, c0=c0, gamma=7.0)
@@ -71,7 +74,7 @@ def build(c: PoiseuilleConfig, solver) -> Scene:
     pad = (layers + 2) * dx
     domain = Domain((0.0, -pad), (Lx, d + pad), (True, False))
 
-    def diagnostics(s, t, kernel, hh):
+    def diagnostics(s, t):
         fl = s.ptype == FLUID
         y = s.pos[fl, 1].double().cpu().numpy()
         u = s.vel[fl, 0].double().cpu().numpy()
@@ -81,7 +84,7 @@ def build(c: PoiseuilleConfig, solver) -> Scene:
         return {"u_center": float(u[mid].mean()), "u_center_exact": float(poiseuille_startup(0.5 * d, t, d, c.nu, c.F)),
                 "profile_err": float(err.max()), "profile_l2": float(np.sqrt((err**2).mean()))}
 
-    return Scene(name="poiseuille", dim=2, dx=dx, domain=domain, state=state, eos=eos, terms=terms,
-                 boundary=AdamiWalls(eos=eos, gravity=(0.0, 0.0)), t_end=c.t_end, frame_dt=c.frame_dt, nu=c.nu,
-                 rho0=c.rho0, diagnostics=diagnostics, meta={"d": d, "nu": c.nu, "F": c.F, "u_max": u_max,
-                                                            "resolution": c.resolution})
+    return Scene(name="poiseuille", dim=2, dx=dx, h=disc.h, kernel=disc.kernel, domain=domain, state=state, eos=eos,
+                 terms=terms, boundary=AdamiWalls(eos=eos, gravity=(0.0, 0.0)), t_end=c.t_end, frame_dt=c.frame_dt,
+                 nu=c.nu, rho0=c.rho0, diagnostics=diagnostics,
+                 meta={"d": d, "nu": c.nu, "F": c.F, "u_max": u_max, "resolution": c.resolution})

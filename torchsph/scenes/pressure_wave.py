@@ -22,20 +22,18 @@ from __future__ import annotations
 import csv
 import math
 from dataclasses import dataclass, field, fields
-from typing import Optional
+from typing import ClassVar, Optional
 
 import numpy as np
-import torch
 
 from ..config import ConfigError, require_positive
 from ..data import DATA
 from ..domain import Domain
 from ..eos import Polynomial
 from ..geometry import lattice
-from ..kernels import make_kernel
 from ..sources import BeamDeposition, GaussianDeposition, e0_for_peak_pressure, e0_for_temperature_rise
 from ..terms import ArtificialViscosity, Continuity, DensityDiffusion, InternalEnergy, PressureGradient, TensileCorrection
-from . import Scene, make_state, register
+from . import Discretisation, Scene, make_state, register
 
 PROBES = (("p_centre", (0.0, 0.0)), ("p_x25", (0.025, 0.0)), ("p_x45", (0.045, 0.0)), ("p_diag35", (0.035, 0.035)))
 C0_ISSUE = 1450.0  # m/s, sound speed of the issue (the CSV: 1451 m/s)
@@ -74,6 +72,7 @@ MercuryConfig = PolynomialMaterial
 @dataclass
 class PressureWaveConfig:
     name: str = "pressure_wave"
+    dim: ClassVar[int] = 2
     dx: float = 0.0005  # particle spacing (m)
     t_end: float = 1e-4  # s
     L: float = 0.1  # side of the square (m)
@@ -90,6 +89,9 @@ class PressureWaveConfig:
     frame_dt: float = 1e-5  # s (trajectory frames; probes are sampled every probe_every steps)
     probe_every: int = 2  # steps
     material: PolynomialMaterial = field(default_factory=PolynomialMaterial)
+
+    def spacing(self) -> float:
+        return self.dx
 
     @staticmethod
     def validate(c) -> None:
@@ -137,7 +139,7 @@ def peak_pressure(c: PressureWaveConfig, eos: Polynomial) -> tuple[float, float]
 
 
 @register("pressure_wave", PressureWaveConfig)
-def build(c: PressureWaveConfig, solver) -> Scene:
+def build(c: PressureWaveConfig, d: Discretisation) -> Scene:
     m = c.material
     eos = Polynomial(rho0=m.rho0, C0=m.C0, C1=m.C1, C2=m.C2, C3=m.C3, C4=m.C4, C5=m.C5, C6=m.C6, p_min=c.p_min)
     dx, half = c.dx, 0.5 * c.L
@@ -149,12 +151,12 @@ def build(c: PressureWaveConfig, solver) -> Scene:
     else:
         energy = GaussianDeposition(centre, c.sigma, e0).energy(pos)
     state = make_state(pos, pos[:, 0] * 0.0 + m.rho0, eos, dx, energy=energy)
-    h = solver.h_over_dx * dx
+    h = d.h
     terms = [Continuity(), PressureGradient(), ArtificialViscosity(alpha=c.alpha), InternalEnergy(alpha=c.alpha)]
     if c.delta > 0:
         terms.append(DensityDiffusion(delta=c.delta, c0=eos.c0, rho0=m.rho0))
     if c.tensile_correction:
-        w_dp = float(make_kernel(solver.kernel, 2).w(torch.tensor(dx, dtype=torch.float64), h))
+        w_dp = d.w(dx)
         terms.append(TensileCorrection(w_dp=w_dp, epsilon=c.tensile_epsilon, n=c.tensile_n))
     if c.pulse_length > 0:
         terms.append(BeamDeposition(centre, c.sigma, e0, c.pulse_length))
@@ -164,8 +166,8 @@ def build(c: PressureWaveConfig, solver) -> Scene:
     def plots(outdir, scene):
         pressure_wave_plots(outdir, c, A, eos.c0)
 
-    return Scene(name="pressure_wave", dim=2, dx=dx, domain=domain, state=state, eos=eos, terms=tuple(terms),
-                 t_end=c.t_end, frame_dt=c.frame_dt, rho0=m.rho0, plots=plots, probes=PROBES,
+    return Scene(name="pressure_wave", dim=2, dx=dx, h=h, kernel=d.kernel, domain=domain, state=state, eos=eos,
+                 terms=tuple(terms), t_end=c.t_end, frame_dt=c.frame_dt, rho0=m.rho0, plots=plots, probes=PROBES,
                  probe_every=c.probe_every,
                  meta={"L": c.L, "sigma": c.sigma, "peak_pressure": A, "e0": e0, "c0": eos.c0,
                        "pulse_length": c.pulse_length, "material": m.name})

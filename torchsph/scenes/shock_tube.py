@@ -26,6 +26,7 @@ Run config: the density leaves the default bounds 0.5..2 rho0, so this scene's c
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -36,12 +37,13 @@ from ..eos import IdealGas
 from ..exact import sod_shock_tube
 from ..state import FLUID, SOLID_WALL, ParticleState
 from ..terms import ArtificialConductivity, ArtificialViscosity, Continuity, InternalEnergy, PressureGradient
-from . import Scene, register
+from . import Discretisation, Scene, register
 
 
 @dataclass
 class ShockTubeConfig:
     name: str = "shock_tube"
+    dim: ClassVar[int] = 1
     resolution: int = 800  # particles per metre on the left side
     t_end: float = 0.2  # s
     x0: float = 0.5  # m
@@ -55,6 +57,10 @@ class ShockTubeConfig:
     alpha_u: float = 1.0  # artificial conductivity (0: off)
     smooth: float = 1.0  # width of the initial logistic transition in rho and p, in units of dx_R (0: sharp)
     frame_dt: float = 0.02  # s
+
+    def spacing(self) -> float:
+        """dx_R, the coarse (right) spacing, which sets h."""
+        return 1.0 / self.resolution * self.rho_l / self.rho_r
 
     @staticmethod
     def validate(c) -> None:
@@ -95,10 +101,9 @@ def _wave_positions(x: np.ndarray, rho: np.ndarray, u: np.ndarray, p: np.ndarray
 
 
 @register("shock_tube", ShockTubeConfig)
-def build(c: ShockTubeConfig, solver) -> Scene:
+def build(c: ShockTubeConfig, d: Discretisation) -> Scene:
     dxl = 1.0 / c.resolution
-    dxr = dxl * c.rho_l / c.rho_r
-    h = solver.h_over_dx * dxr
+    dxr, h = d.dx, d.h
     ext = 3.0 * h  # frozen continuation beyond each end
     w = c.smooth * dxr
 
@@ -135,7 +140,8 @@ def build(c: ShockTubeConfig, solver) -> Scene:
     left_s = (c.rho_l, 0.0, c.p_l)
     right_s = (c.rho_r, 0.0, c.p_r)
 
-    def diagnostics(s, tt, kernel, hh):
+    def diagnostics(s, tt):
+        hh = h
         fl = (s.ptype == FLUID).cpu().numpy()
         xs = s.pos[:, 0].double().cpu().numpy()[fl]
         order = np.argsort(xs)
@@ -178,6 +184,7 @@ def build(c: ShockTubeConfig, solver) -> Scene:
         out["rho_l1"] = float(np.abs(r - ex.rho)[(xs > 0.1) & (xs < 0.95)].mean())
         return out
 
-    return Scene(name="shock_tube", dim=1, dx=dxr, domain=domain, state=state, eos=eos, terms=tuple(terms),
-                 t_end=c.t_end, frame_dt=c.frame_dt, rho0=(c.rho_l * c.rho_r) ** 0.5, diagnostics=diagnostics,
+    return Scene(name="shock_tube", dim=1, dx=dxr, h=h, kernel=d.kernel, domain=domain, state=state, eos=eos,
+                 terms=tuple(terms), t_end=c.t_end, frame_dt=c.frame_dt, rho0=(c.rho_l * c.rho_r) ** 0.5,
+                 diagnostics=diagnostics,
                  meta={"resolution": c.resolution, "dx_left": dxl, "dx_right": dxr})

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -30,12 +31,13 @@ from ..exact import taylor_green_2d, taylor_green_decay_rate
 from ..geometry import lattice
 from ..state import FLUID
 from ..terms import Continuity, DensityDiffusion, LaminarViscosity, PressureGradient
-from . import Scene, make_state, register
+from . import Discretisation, Scene, make_state, register
 
 
 @dataclass
 class TaylorGreenConfig:
     name: str = "taylor_green"
+    dim: ClassVar[int] = 2
     resolution: int = 50  # particles across L
     t_end: float = 1.0  # s (b t_end = 0.79)
     L: float = 1.0  # m
@@ -48,6 +50,9 @@ class TaylorGreenConfig:
     delta: float = 0.0  # density diffusion coefficient (0: off)
     shifting: float = 1.0  # particle shifting (Sun et al. 2017) strength, in units of CFL Ma (0: off)
     frame_dt: float = 0.05  # s
+
+    def spacing(self) -> float:
+        return self.L / self.resolution
 
     @staticmethod
     def validate(c) -> None:
@@ -87,10 +92,10 @@ class ParticleShifting:
 
 
 @register("taylor_green", TaylorGreenConfig)
-def build(c: TaylorGreenConfig, solver) -> Scene:
+def build(c: TaylorGreenConfig, d: Discretisation) -> Scene:
     L, U = c.L, c.U
     nu = U * L / c.Re
-    dx = L / c.resolution
+    dx = d.dx
     eos = Tait(rho0=c.rho0, c0=c.c0, gamma=c.gamma, p_background=c.p_background)
     pos = lattice((0.0, 0.0), (L, L), dx)
     u, v, p = taylor_green_2d(pos[:, 0].numpy(), pos[:, 1].numpy(), 0.0, L, U, nu, c.rho0)
@@ -103,18 +108,12 @@ def build(c: TaylorGreenConfig, solver) -> Scene:
     domain = Domain((0.0, 0.0), (L, L), (True, True))
     boundary = None
     if c.shifting > 0:
-        from ..integrators import make_integrator
-        from ..kernels import make_kernel
-
-        h = solver.h_over_dx * dx
-        w_dx = float(make_kernel(solver.kernel, 2).w(torch.tensor(dx, dtype=torch.float64), h))
-        stages = make_integrator(solver.integrator)[1]
-        boundary = ParticleShifting(coef=c.shifting * solver.cfl * U / c.c0 / stages, w_dx=w_dx)
+        boundary = ParticleShifting(coef=c.shifting * d.cfl * U / c.c0 / d.stages, w_dx=d.w(dx))
     b = taylor_green_decay_rate(L, nu)
     k = 2.0 * math.pi / L
     hist: dict[float, float] = {}
 
-    def diagnostics(s, t, kernel, h):
+    def diagnostics(s, t):
         fl = s.ptype == FLUID
         x, vv, m = s.pos[fl].double(), s.vel[fl].double(), s.m[fl].double()
         phi = torch.stack([-torch.cos(k * x[:, 0]) * torch.sin(k * x[:, 1]),
@@ -135,6 +134,6 @@ def build(c: TaylorGreenConfig, solver) -> Scene:
         return {"amp": amp, "amp_exact": math.exp(-b * t), "ke_ratio": ke / (ke0 * math.exp(-2 * b * t)) if ke0 else 0.0,
                 "decay_rate": bfit, "decay_rate_err": bfit / b - 1.0}
 
-    return Scene(name="taylor_green", dim=2, dx=dx, domain=domain, state=state, eos=eos, terms=tuple(terms), boundary=boundary,
-                 t_end=c.t_end, frame_dt=c.frame_dt, nu=nu, rho0=c.rho0, diagnostics=diagnostics,
+    return Scene(name="taylor_green", dim=2, dx=dx, h=d.h, kernel=d.kernel, domain=domain, state=state, eos=eos,
+                 terms=tuple(terms), boundary=boundary, t_end=c.t_end, frame_dt=c.frame_dt, nu=nu, rho0=c.rho0, diagnostics=diagnostics,
                  meta={"L": L, "U": U, "nu": nu, "decay_rate_exact": b, "resolution": c.resolution})

@@ -1,0 +1,98 @@
+#!/usr/bin/env python3
+"""Fused interaction kernel against the pair-sum path (and the CPU build), on random states.
+
+    python tests/gpu/gpu_check_fused.py [--out DIR] [--device cuda]
+
+For the 2D dam break (H/dx = 30), the hydrostatic tank (both forms of the density diffusion's
+hydrostatic correction) and the 3D dam break (6 across H), both
+kernels, float32 and float64: velocities perturbed by N(0, 0.3 m/s), densities by 1 %, then the
+wall pressure and the rates dρ/dt, dv/dt (fluid rows) from solver.interactions=fused and =pairs on the same
+neighbour list (and fused on the CPU for the same inputs). Pass: max |fused - pairs| / max |pairs|
+<= 1e-11 (float64), 2e-5 (float32). On a GPU every check runs for each --tpr (threads per
+neighbour row of the CUDA kernels, solver.threads_per_row; default 1,4). Writes
+DIR/gpu_check_fused.json; exit 1 on a failure.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))  # the checkout's torchsph
+
+from omegaconf import OmegaConf  # noqa: E402
+
+from torchsph.app import build_scene, compose  # noqa: E402
+from torchsph.solver import Solver  # noqa: E402
+
+TOL = {torch.float64: 1e-11, torch.float32: 2e-5}
+SCENES = (["scene.H_over_dx=30"], ["scene=hydrostatic", "scene.resolution=20"],
+          ["scene=hydrostatic", "scene.resolution=20", "scene.dd_hydrostatic=linear"],
+          ["scene=dam_break_3d", "scene.resolution=6"])
+
+
+def solver(ov, mode, device, dtype, kernel, tpr=1):
+    cfg = compose(list(ov) + [f"solver.kernel={kernel}"])
+    scene = build_scene(cfg)
+    sc = OmegaConf.to_object(cfg.solver)
+    sc.interactions, sc.compile, sc.threads_per_row = mode, False, int(tpr)
+    return Solver(scene, sc, device, dtype)
+
+
+def rel(x, y):
+    return float((x - y).abs().max() / y.abs().max().clamp(min=1e-300))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--out", default=os.environ.get("OUT", "."))
+    ap.add_argument("--tpr", default="1,4",
+                    help="threads per neighbour row of the CUDA kernels to check (solver.threads_per_row), comma list")
+    a = ap.parse_args()
+    dev = torch.device(a.device)
+    results, ok = [], True
+    tprs = [t for t in a.tpr.split(",") if t] if dev.type == "cuda" else ["1"]
+    for tpr, ov in [(t, o) for t in tprs for o in SCENES]:
+        for kernel in ("wendland_c2", "cubic_spline"):
+            for dtype in (torch.float64, torch.float32):
+                pa, fu = solver(ov, "pairs", dev, dtype, kernel), solver(ov, "fused", dev, dtype, kernel, tpr)
+                assert fu.fused is not None and pa.fused is None
+                s = pa.initial_state()
+                g = torch.Generator().manual_seed(1)
+                s = s.replace(vel=s.vel + 0.3 * torch.randn(s.vel.shape, generator=g, dtype=dtype).to(dev),
+                              rho=s.rho * (1 + 0.01 * torch.randn(s.rho.shape, generator=g, dtype=dtype).to(dev)))
+                s = s.replace(p=pa.scene.eos.pressure(s.rho, None), cs=pa.scene.eos.sound_speed(s.rho, None))
+                nb = pa.allocate(s)
+                s = s.permute(nb.order)
+                t = torch.zeros((), dtype=torch.float64, device=dev)
+                sa, ra = pa.rhs(s, t, nb)
+                sb, rb = fu.rhs(s, t, nb)
+                fl = s.ptype == 0  # fluid rows (the fused kernel gives fixed walls zero rates)
+                rec = {"scene": " ".join(ov), "tpr": int(tpr), "kernel": kernel, "dtype": str(dtype), "N": s.n, "K": nb.max_neighbors,
+                       "p_wall": rel(sb.p, sa.p), "drho": rel(rb.drho_dt[fl], ra.drho_dt[fl]),
+                       "dv": rel(rb.dv_dt[fl], ra.dv_dt[fl])}
+                if dev.type == "cuda":
+                    cpu = solver(ov, "fused", "cpu", dtype, kernel)
+                    sc_, rc_ = cpu.rhs(s.to("cpu", dtype), t.cpu(), nb.to("cpu") if hasattr(nb, "to") else
+                                        type(nb)(nb.idx.cpu(), nb.count.cpu(), nb.overflow.cpu(), nb.order.cpu(),
+                                                 nb.max_neighbors, nb.cell_capacity))
+                    rec["cpu_vs_gpu_dv"] = rel(rb.dv_dt.cpu(), rc_.dv_dt)
+                    rec["cpu_vs_gpu_drho"] = rel(rb.drho_dt.cpu(), rc_.drho_dt)
+                worst = max(v for k, v in rec.items() if k in ("p_wall", "drho", "dv", "cpu_vs_gpu_dv", "cpu_vs_gpu_drho"))
+                rec["pass"] = worst <= TOL[dtype]
+                ok &= rec["pass"]
+                results.append(rec)
+                print(json.dumps(rec), flush=True)
+    os.makedirs(a.out, exist_ok=True)
+    with open(os.path.join(a.out, "gpu_check_fused.json"), "w") as f:
+        json.dump({"pass": ok, "results": results}, f, indent=1)
+    print("fused check:", "PASS" if ok else "FAIL")
+    sys.exit(0 if ok else 1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,65 @@
+"""A non-editable install carries the configs: build the wheel, install it into a fresh venv
+(torch, hydra and the rest from the system site-packages) and run a scene from another folder."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tomllib
+import venv
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_every_package_is_listed_in_pyproject():
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.relative_to(ROOT).parent.parts) for p in (ROOT / "torchsph").rglob("*.py")
+             if "__pycache__" not in p.parts}
+    assert found - listed == set(), "add these packages to [tool.setuptools] packages in pyproject.toml"
+    assert "torchsph.conf" in listed
+
+
+@pytest.mark.slow
+def test_wheel_installs_configs_and_runs_from_any_folder(tmp_path):
+    src = tmp_path / "src"  # a copy of what the build reads, so the build leaves the checkout alone
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    skip = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for name in ("torchsph", "conf"):
+        shutil.copytree(ROOT / name, src / name, ignore=skip)
+    wheels = tmp_path / "wheels"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(wheels),
+                    str(src)], check=True, capture_output=True, timeout=300)
+    (wheel,) = wheels.glob("torchsph-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    assert {"torchsph/conf/config.yaml", "torchsph/conf/scene/dam_break.yaml", "torchsph/conf/run/shock_tube.yaml",
+            "torchsph/scenes/dam_break.py"} <= names
+    env_dir = tmp_path / "venv"
+    venv.create(env_dir, system_site_packages=True, with_pip=False)
+    py = env_dir / "bin" / "python"
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    env["TORCHSPH_BUILD_DIR"] = str(tmp_path / "ext")  # no C++ build is asked for; none lands in the shared cache
+    subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "-q", "--no-deps", "--no-index",
+                    str(wheel)], check=True, capture_output=True, timeout=300, env=env)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    where = subprocess.run([str(py), "-c", "import torchsph.config as c; print(c.__file__); print(c.conf_dir())"],
+                           cwd=elsewhere, env=env, capture_output=True, text=True, check=True, timeout=120)
+    module, confs = where.stdout.split()
+    assert Path(module).is_relative_to(env_dir) and Path(confs) == Path(module).parent / "conf"
+    out = tmp_path / "out"
+    # the pure-torch paths: no C++ build for a few steps (.ci/run runs the whole command)
+    proc = subprocess.run([str(py), "-m", "torchsph", "scene=dam_break", "scene.t_end=0.05", "scene.H_over_dx=10",
+                           f"output.dir={out}", "output.plots=false", "output.progress=false", "run.max_steps=3",
+                           "solver.neighbors=torch", "solver.interactions=pairs"],
+                          cwd=elsewhere, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = (out / "diagnostics.csv").read_text().splitlines()
+    assert rows[0].startswith("time,") and len(rows) == 1 + 2  # t = 0 and the frame where the 3 steps ended
+    assert (out / "config.yaml").read_text().count("H_over_dx: 10") == 1

@@ -1,0 +1,290 @@
+// Fused interactions, the per-particle code shared by the CUDA kernels (interactions_cuda.cu)
+// and the CPU implementation (interactions_cpu.cpp): every weakly-compressible pair term of one
+// particle in one pass over its neighbour row (gather formulation: each particle sums its own
+// row, so no atomics are needed and the result is deterministic). No torch header.
+//
+// Formulas (torchsph/terms.py and torchsph/walls.py; i the row, j a neighbour, r_ij = x_i - x_j
+// (minimum image on periodic axes), v_ij = v_i - v_j, F_ij = (1/r) dW/dr, grad_i W_ij = F_ij r_ij):
+//   Continuity          drho_i +=  m_j F v_ij.r_ij
+//   PressureGradient    dv_i   += -m_j (p_i/rho_i^2 + p_j/rho_j^2) F r_ij
+//   ArtificialViscosity dv_i   += -m_j Pi_ij F r_ij, Pi_ij = (-alpha c_ij mu + beta mu^2)/rho_ij,
+//                       mu = min(h v_ij.r_ij/(r^2 + eps h^2), 0); fluid j only unless AV_WALLS
+//   DensityDiffusion    drho_i += 2 delta h c0 (rho_j - rho_i + rho0 g.r_ij/c0^2) (-F r^2)/(r^2 + 0.01 h^2)
+//                                  m_j/rho_j, fluid i and j only; DD_LOCAL: (rho_i + rho_j) g.r_ij /
+//                                  (c_i^2 + c_j^2) in place of rho0 g.r_ij/c0^2
+//   Adami walls         p_w = sum_f W (p_f + rho_f g.r_wf) / sum_f W over fluid neighbours f
+// Kernels exactly as torchsph/kernels.py (support 2h, tails within TAIL of the edge zeroed).
+#pragma once
+
+#include "common.h"
+
+namespace torchsph_fused {
+
+using torchsph_ext::kMaxDim;
+using torchsph_ext::t_rint;
+using torchsph_ext::t_sqrt;
+
+constexpr double kTail = 1e-6;  // torchsph.kernels.TAIL
+constexpr int CONTINUITY = 1, PRESSURE = 2, AV = 4, AV_WALLS = 8, DD = 16, DD_HYDRO = 32, KGC = 64,
+              DD_LOCAL = 128;
+constexpr double kMinMoment = 0.9;  // torchsph.terms.kernel_gradient_correction min_moment
+constexpr int FLUID = 0;
+
+// Threads per neighbour row of the CUDA kernels (a divisor of the warp up to 16); the CPU walks
+// each row whole, in order, whatever the value.
+constexpr bool valid_threads_per_row(int64_t tpr) {
+  return tpr == 1 || tpr == 2 || tpr == 4 || tpr == 8 || tpr == 16;
+}
+
+template <typename T>
+struct Params {
+  T box[kMaxDim];
+  int periodic[kMaxDim];
+  int any_periodic;
+  T h, inv_h;
+  T w_norm, f_norm;  // sigma / h^d, sigma / h^(d+2)
+  int flags;
+  T alpha, beta, eps_h2, dd_coef, dd_hydro[kMaxDim];  // dd_hydro = rho0 g / c0^2
+  T g[kMaxDim];
+  T r2_floor;  // 0.01 h^2
+  int64_t N, K;
+};
+
+template <typename T>
+TSPH_HD T edge(T x) { return x > T(kTail) ? x : T(0); }
+
+// W and F = (1/r) dW/dr for kernel KT (0 cubic spline, 1 Wendland C2), dimension D.
+template <typename T, int D, int KT>
+TSPH_HD void kernel_wf(T r, const Params<T>& P, T* w, T* f) {
+  const T q = r * P.inv_h;
+  if (KT == 0) {
+    const T a = edge(T(2) - q), b = edge(T(1) - q);
+    *w = P.w_norm * (T(0.25) * a * a * a - b * b * b);
+    const T inner = T(-3) + T(2.25) * q;
+    const T qc = q > T(1) ? q : T(1);
+    const T outer = T(-0.75) * a * a / qc;
+    *f = P.f_norm * (q < T(1) ? inner : outer);
+  } else {
+    const T t = edge(T(1) - T(0.5) * q);
+    if (D == 1) {
+      *w = P.w_norm * t * t * t * (T(1.5) * q + T(1));
+      *f = P.f_norm * T(-3) * t * t;
+    } else {
+      const T t3 = t * t * t;
+      *w = P.w_norm * t3 * t * (T(2) * q + T(1));
+      *f = P.f_norm * T(-5) * t3;
+    }
+  }
+}
+
+template <typename T, int D>
+TSPH_HD void displacement(const T* pos, int64_t i, int64_t j, const Params<T>& P, T* d, T* r2) {
+  T s = 0;
+#pragma unroll
+  for (int a = 0; a < D; ++a) {
+    T x = pos[i * D + a] - pos[j * D + a];
+    if (P.any_periodic && P.periodic[a]) x = x - P.box[a] * t_rint(x / P.box[a]);
+    d[a] = x;
+    s += x * x;
+  }
+  *r2 = s;
+}
+
+// L = M^-1 applied to a (in place) for the symmetric D x D moment matrix M (lower triangle
+// filled), when tr(M)/D >= kMinMoment and det(M) > 0; a is left as it is otherwise (L = I).
+template <typename T, int D>
+TSPH_HD void apply_kgc(const T (&M)[D][D], T* a) {
+  T tr = 0;
+#pragma unroll
+  for (int k = 0; k < D; ++k) tr += M[k][k];
+  if (!(tr >= T(kMinMoment) * T(D))) return;
+  if constexpr (D == 1) {
+    if (M[0][0] > T(0)) a[0] = a[0] / M[0][0];
+  } else if constexpr (D == 2) {
+    const T xx = M[0][0], xy = M[1][0], yy = M[1][1];
+    const T det = xx * yy - xy * xy;
+    if (!(det > T(0))) return;
+    const T ax = a[0], ay = a[1];
+    a[0] = (yy * ax - xy * ay) / det;
+    a[1] = (-xy * ax + xx * ay) / det;
+  } else {
+    const T xx = M[0][0], yx = M[1][0], yy = M[1][1], zx = M[2][0], zy = M[2][1], zz = M[2][2];
+    const T c00 = yy * zz - zy * zy, c01 = zy * zx - yx * zz, c02 = yx * zy - yy * zx;
+    const T c11 = xx * zz - zx * zx, c12 = yx * zx - xx * zy, c22 = xx * yy - yx * yx;
+    const T det = xx * c00 + yx * c01 + zx * c02;
+    if (!(det > T(0))) return;
+    const T ax = a[0], ay = a[1], az = a[2];
+    a[0] = (c00 * ax + c01 * ay + c02 * az) / det;
+    a[1] = (c01 * ax + c11 * ay + c12 * az) / det;
+    a[2] = (c02 * ax + c12 * ay + c22 * az) / det;
+  }
+}
+
+// Partial sums of one neighbour row (or of a strided part of it: entries first, first + stride, ...).
+template <typename T, int D>
+struct RowSums {
+  T cont, diff, acc[D], acc_p[D], M[D][D];
+  TSPH_HD void zero() {
+    cont = diff = T(0);
+#pragma unroll
+    for (int a = 0; a < D; ++a) {
+      acc[a] = acc_p[a] = T(0);
+#pragma unroll
+      for (int b = 0; b < D; ++b) M[a][b] = T(0);
+    }
+  }
+};
+
+// Rates of particle i. KG: kernel-gradient-corrected pressure term (flag KGC; Bonet & Lok 1999).
+// wcsph_row_part adds the row entries first, first + stride, ... to S (stride 1: the whole row,
+// what the CPU build and the one-thread-per-row kernel do); wcsph_row_finish turns complete sums
+// into the rates.
+template <typename T, int D, int KT, bool KG>
+TSPH_HD void wcsph_row_part(int64_t i, int64_t first, int64_t stride, const T* __restrict__ pos,
+                            const T* __restrict__ vel, const T* __restrict__ rho, const T* __restrict__ p,
+                            const T* __restrict__ cs, const T* __restrict__ m, const int8_t* __restrict__ ptype,
+                            const int64_t* __restrict__ idx, const Params<T>& P, RowSums<T, D>& S) {
+  const int flags = P.flags;
+  const T rho_i = rho[i], p_i = p[i], cs_i = cs[i];
+  const T pi_i = p_i / (rho_i * rho_i);
+  T v_i[D];
+#pragma unroll
+  for (int a = 0; a < D; ++a) v_i[a] = vel[i * D + a];
+  const int64_t* row = idx + i * P.K;
+  for (int64_t k = first; k < P.K; k += stride) {
+    const int64_t j = row[k];
+    if (j >= P.N) break;  // rows are compact: the sentinel follows the last neighbour
+    T d[D], r2;
+    displacement<T, D>(pos, i, j, P, d, &r2);
+    const T r = t_sqrt(r2);
+    T w, F;
+    kernel_wf<T, D, KT>(r, P, &w, &F);
+    (void)w;
+    const T m_j = m[j], rho_j = rho[j];
+    T vr = 0;
+#pragma unroll
+    for (int a = 0; a < D; ++a) vr += (v_i[a] - vel[j * D + a]) * d[a];
+    const bool fluid_j = ptype[j] == FLUID;
+    if (flags & CONTINUITY) S.cont += m_j * F * vr;
+    T coef = 0;  // pair coefficient of -F r_ij in dv_i
+    if (flags & PRESSURE) {
+      const T cp = m_j * (pi_i + p[j] / (rho_j * rho_j)) * F;
+      if (KG) {
+#pragma unroll
+        for (int a = 0; a < D; ++a) S.acc_p[a] -= cp * d[a];
+        const T wv = -(m_j / rho_j) * F;
+#pragma unroll
+        for (int a = 0; a < D; ++a)
+#pragma unroll
+          for (int b = 0; b <= a; ++b) S.M[a][b] += wv * d[a] * d[b];
+      } else {
+        coef += cp;
+      }
+    }
+    if ((flags & AV) && (fluid_j || (flags & AV_WALLS))) {
+      T mu = P.h * vr / (r2 + P.eps_h2);
+      mu = mu < T(0) ? mu : T(0);
+      const T c_ij = T(0.5) * (cs_i + cs[j]);
+      const T rho_ij = T(0.5) * (rho_i + rho_j);
+      const T pi_ij = (-P.alpha * c_ij * mu + P.beta * mu * mu) / rho_ij;
+      coef += m_j * pi_ij * F;
+    }
+#pragma unroll
+    for (int a = 0; a < D; ++a) S.acc[a] -= coef * d[a];
+    if ((flags & DD) && fluid_j) {
+      T drho = rho_j - rho_i;
+      if (flags & DD_LOCAL) {  // rho_ij g.r_ij / c_ij^2 (DensityDiffusion hydrostatic="local")
+        T gr = 0;
+#pragma unroll
+        for (int a = 0; a < D; ++a) gr += d[a] * P.g[a];
+        const T c_j = cs[j];
+        drho += gr * ((rho_i + rho_j) / (cs_i * cs_i + c_j * c_j));
+      } else if (flags & DD_HYDRO) {  // rho0 g.r_ij / c0^2 (hydrostatic="linear")
+        T gr = 0;
+#pragma unroll
+        for (int a = 0; a < D; ++a) gr += d[a] * P.dd_hydro[a];
+        drho += gr;
+      }
+      S.diff += drho * (-F * r2) / (r2 + P.r2_floor) * m_j / rho_j;
+    }
+  }
+}
+
+template <typename T, int D, bool KG>
+TSPH_HD void wcsph_row_finish(int64_t i, RowSums<T, D>& S, const Params<T>& P, T* __restrict__ drho_out,
+                              T* __restrict__ dv_out) {
+  drho_out[i] = S.cont + P.dd_coef * S.diff;
+  if (KG) apply_kgc<T, D>(S.M, S.acc_p);
+#pragma unroll
+  for (int a = 0; a < D; ++a) dv_out[i * D + a] = S.acc[a] + S.acc_p[a];
+}
+
+template <typename T, int D>
+TSPH_HD void wall_rates(int64_t i, T* __restrict__ drho_out, T* __restrict__ dv_out) {
+  // walls do not move: their rates are never used (Solver.advance masks them)
+  drho_out[i] = T(0);
+#pragma unroll
+  for (int a = 0; a < D; ++a) dv_out[i * D + a] = T(0);
+}
+
+template <typename T, int D, int KT, bool KG>
+TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict__ vel, const T* __restrict__ rho,
+                       const T* __restrict__ p, const T* __restrict__ cs, const T* __restrict__ m,
+                       const int8_t* __restrict__ ptype, const int64_t* __restrict__ idx, const Params<T>& P,
+                       T* __restrict__ drho_out, T* __restrict__ dv_out) {
+  if (ptype[i] != FLUID) {
+    wall_rates<T, D>(i, drho_out, dv_out);
+    return;
+  }
+  RowSums<T, D> S;
+  S.zero();
+  wcsph_row_part<T, D, KT, KG>(i, 0, 1, pos, vel, rho, p, cs, m, ptype, idx, P, S);
+  wcsph_row_finish<T, D, KG>(i, S, P, drho_out, dv_out);
+}
+
+template <typename T, int D, int KT>
+TSPH_HD void wall_row_part(int64_t i, int64_t first, int64_t stride, const T* __restrict__ pos,
+                           const T* __restrict__ rho, const T* __restrict__ p, const int8_t* __restrict__ ptype,
+                           const int64_t* __restrict__ idx, const Params<T>& P, T* num_out, T* den_out) {
+  T num = 0, den = 0;
+  const int64_t* row = idx + i * P.K;
+  for (int64_t k = first; k < P.K; k += stride) {
+    const int64_t j = row[k];
+    if (j >= P.N) break;
+    if (ptype[j] != FLUID) continue;
+    T d[D], r2;
+    displacement<T, D>(pos, i, j, P, d, &r2);
+    T w, F;
+    kernel_wf<T, D, KT>(t_sqrt(r2), P, &w, &F);
+    (void)F;
+    T gr = 0;
+#pragma unroll
+    for (int a = 0; a < D; ++a) gr += d[a] * P.g[a];
+    num += w * (p[j] + rho[j] * gr);
+    den += w;
+  }
+  *num_out = num;
+  *den_out = den;
+}
+
+template <typename T, int D, int KT>
+TSPH_HD void wall_row(int64_t i, const T* __restrict__ pos, const T* __restrict__ rho, const T* __restrict__ p,
+                      const int8_t* __restrict__ ptype, const int64_t* __restrict__ idx, const Params<T>& P,
+                      T* __restrict__ out) {
+  if (ptype[i] == FLUID) {
+    out[i] = p[i];
+    return;
+  }
+  T num, den;
+  wall_row_part<T, D, KT>(i, 0, 1, pos, rho, p, ptype, idx, P, &num, &den);
+  out[i] = den > T(0) ? num / den : T(0);
+}
+
+// Normalisation sigma of kernel kt (0 cubic spline, 1 Wendland C2) in dimension dim: W = sigma / h^dim w(q).
+inline double kernel_sigma(int kt, int64_t dim) {
+  const double pi = 3.14159265358979323846;
+  if (kt == 0) return dim == 1 ? 2.0 / 3.0 : dim == 2 ? 10.0 / (7.0 * pi) : 1.0 / pi;
+  return dim == 1 ? 5.0 / 8.0 : dim == 2 ? 7.0 / (4.0 * pi) : 21.0 / (16.0 * pi);
+}
+
+}  // namespace torchsph_fused

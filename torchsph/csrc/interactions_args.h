@@ -1,0 +1,158 @@
+// Host side of the fused interaction ops shared by both devices (interactions_cpu.cpp,
+// interactions_cuda.cu): argument checks, Params from the op arguments, the outputs, and the
+// dispatch over dtype, dimension and kernel.
+#pragma once
+
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+
+#include <initializer_list>
+#include <tuple>
+
+#include "interactions.h"
+
+namespace torchsph_fused {
+
+using Rates = std::tuple<at::Tensor, at::Tensor>;
+
+template <typename T>
+Params<T> make_params(int64_t N, int64_t K, int64_t dim, at::ArrayRef<double> box, at::IntArrayRef periodic,
+                      int64_t kernel, double h, int64_t flags, double alpha, double beta, double eps, double delta,
+                      double c0, double rho0, at::ArrayRef<double> gravity) {
+  TORCH_CHECK(dim >= 1 && dim <= kMaxDim, "fused interactions: dimension must be 1, 2 or 3");
+  TORCH_CHECK(static_cast<int64_t>(box.size()) == dim && static_cast<int64_t>(periodic.size()) == dim,
+              "fused interactions: box and periodic need one entry per axis");
+  TORCH_CHECK(static_cast<int64_t>(gravity.size()) == dim, "fused interactions: gravity needs one entry per axis");
+  TORCH_CHECK(kernel == 0 || kernel == 1, "fused interactions: kernel must be 0 (cubic_spline) or 1 (wendland_c2)");
+  TORCH_CHECK(h > 0, "fused interactions: h must be positive");
+  Params<T> P{};
+  P.any_periodic = 0;
+  for (int64_t a = 0; a < dim; ++a) {
+    P.box[a] = static_cast<T>(box[a]);
+    P.periodic[a] = periodic[a] ? 1 : 0;
+    P.any_periodic |= P.periodic[a];
+    P.g[a] = static_cast<T>(gravity[a]);
+    P.dd_hydro[a] = c0 > 0 ? static_cast<T>(rho0 * gravity[a] / (c0 * c0)) : T(0);
+  }
+  // the same float arithmetic as torchsph.kernels: sigma / h**d as a Python float, cast to T
+  const double sigma = kernel_sigma(static_cast<int>(kernel), dim);
+  P.h = static_cast<T>(h);
+  P.inv_h = static_cast<T>(1.0 / h);
+  P.w_norm = static_cast<T>(sigma / std::pow(h, static_cast<double>(dim)));
+  P.f_norm = static_cast<T>(sigma / std::pow(h, static_cast<double>(dim + 2)));
+  P.flags = static_cast<int>(flags);
+  P.alpha = static_cast<T>(alpha);
+  P.beta = static_cast<T>(beta);
+  P.eps_h2 = static_cast<T>(eps * h * h);
+  P.dd_coef = static_cast<T>(2.0 * delta * h * c0);
+  P.r2_floor = static_cast<T>(0.01 * h * h);
+  P.N = N;
+  P.K = K;
+  return P;
+}
+
+inline void check_inputs(const at::Tensor& pos, std::initializer_list<const at::Tensor*> fields,
+                         const at::Tensor& ptype, const at::Tensor& idx) {
+  TORCH_CHECK(pos.dim() == 2, "fused interactions: pos must be (N, dim)");
+  const int64_t N = pos.size(0);
+  for (const at::Tensor* f : fields) {
+    TORCH_CHECK(f->scalar_type() == pos.scalar_type(), "fused interactions: all fields need the dtype of pos");
+    TORCH_CHECK(f->size(0) == N, "fused interactions: every field needs N rows");
+    TORCH_CHECK(f->device() == pos.device(), "fused interactions: all tensors on one device");
+  }
+  TORCH_CHECK(ptype.scalar_type() == at::kChar && ptype.numel() == N, "fused interactions: ptype must be (N,) int8");
+  TORCH_CHECK(idx.scalar_type() == at::kLong && idx.dim() == 2 && idx.size(0) == N,
+              "fused interactions: idx must be (N, K) int64");
+  TORCH_CHECK(ptype.device() == pos.device() && idx.device() == pos.device(),
+              "fused interactions: all tensors on one device");
+}
+
+// Device pointers of the wcsph_rates inputs and outputs.
+template <typename T>
+struct RatesPtrs {
+  const T *pos, *vel, *rho, *p, *cs, *m;
+  const int8_t* ptype;
+  const int64_t* idx;
+  T *drho, *dv;
+};
+
+// Device pointers of the adami_wall_pressure inputs and output.
+template <typename T>
+struct WallPtrs {
+  const T *pos, *rho, *p;
+  const int8_t* ptype;
+  const int64_t* idx;
+  T* out;
+};
+
+// f(dim_tag, kernel_tag, Params<T>) for the dtype of pos and the dimension and kernel of the call.
+template <typename F>
+void dispatch_params(const at::Tensor& pos, int64_t K, at::ArrayRef<double> box, at::IntArrayRef periodic,
+                     int64_t kernel, double h, int64_t flags, double alpha, double beta, double eps, double delta,
+                     double c0, double rho0, at::ArrayRef<double> gravity, F&& f) {
+  const int64_t N = pos.size(0), dim = pos.size(1);
+  AT_DISPATCH_FLOATING_TYPES(pos.scalar_type(), "fused_interactions", [&] {
+    const Params<scalar_t> P = make_params<scalar_t>(N, K, dim, box, periodic, kernel, h, flags, alpha, beta, eps,
+                                                     delta, c0, rho0, gravity);
+    torchsph_ext::dispatch_dim(dim, [&](auto dim_tag) {
+      if (kernel == 0) f(dim_tag, std::integral_constant<int, 0>{}, P);
+      else f(dim_tag, std::integral_constant<int, 1>{}, P);
+    });
+  });
+}
+
+// wcsph_rates for either device: checks, contiguous inputs, outputs; run(dim_tag, kernel_tag,
+// Params<T>, RatesPtrs<T>) computes the rates of all N rows.
+template <typename Run>
+Rates wcsph_rates_common(const at::Tensor& pos_in, const at::Tensor& vel_in, const at::Tensor& rho_in,
+                         const at::Tensor& p_in, const at::Tensor& cs_in, const at::Tensor& m_in,
+                         const at::Tensor& ptype_in, const at::Tensor& idx_in, at::ArrayRef<double> box,
+                         at::IntArrayRef periodic, int64_t kernel, double h, int64_t flags, double alpha,
+                         double beta, double eps, double delta, double c0, double rho0,
+                         at::ArrayRef<double> gravity, int64_t threads_per_row, Run&& run) {
+  check_inputs(pos_in, {&vel_in, &rho_in, &p_in, &cs_in, &m_in}, ptype_in, idx_in);
+  TORCH_CHECK(valid_threads_per_row(threads_per_row),
+              "fused interactions: threads_per_row must be 1, 2, 4, 8 or 16, got ", threads_per_row);
+  const at::Tensor pos = pos_in.contiguous(), vel = vel_in.contiguous(), rho = rho_in.contiguous(),
+                   p = p_in.contiguous(), cs = cs_in.contiguous(), m = m_in.contiguous(),
+                   ptype = ptype_in.contiguous(), idx = idx_in.contiguous();
+  const int64_t N = pos.size(0), dim = pos.size(1);
+  at::Tensor drho = at::empty({N}, pos.options()), dv = at::empty({N, dim}, pos.options());
+  if (N == 0) return {drho, dv};
+  dispatch_params(pos, idx.size(1), box, periodic, kernel, h, flags, alpha, beta, eps, delta, c0, rho0, gravity,
+                  [&](auto dim_tag, auto kernel_tag, const auto& P) {
+                    using T = std::decay_t<decltype(P.h)>;
+                    const RatesPtrs<T> ptr{pos.data_ptr<T>(), vel.data_ptr<T>(), rho.data_ptr<T>(),
+                                           p.data_ptr<T>(),   cs.data_ptr<T>(),  m.data_ptr<T>(),
+                                           ptype.data_ptr<int8_t>(), idx.data_ptr<int64_t>(),
+                                           drho.data_ptr<T>(), dv.data_ptr<T>()};
+                    run(dim_tag, kernel_tag, P, ptr);
+                  });
+  return {drho, dv};
+}
+
+// adami_wall_pressure for either device: checks, contiguous inputs, the output; run(dim_tag,
+// kernel_tag, Params<T>, WallPtrs<T>) computes p_w of all N rows.
+template <typename Run>
+at::Tensor wall_pressure_common(const at::Tensor& pos_in, const at::Tensor& rho_in, const at::Tensor& p_in,
+                                const at::Tensor& ptype_in, const at::Tensor& idx_in, at::ArrayRef<double> box,
+                                at::IntArrayRef periodic, int64_t kernel, double h, at::ArrayRef<double> gravity,
+                                int64_t threads_per_row, Run&& run) {
+  check_inputs(pos_in, {&rho_in, &p_in}, ptype_in, idx_in);
+  TORCH_CHECK(valid_threads_per_row(threads_per_row),
+              "fused interactions: threads_per_row must be 1, 2, 4, 8 or 16, got ", threads_per_row);
+  const at::Tensor pos = pos_in.contiguous(), rho = rho_in.contiguous(), p = p_in.contiguous(),
+                   ptype = ptype_in.contiguous(), idx = idx_in.contiguous();
+  at::Tensor out = at::empty({pos.size(0)}, pos.options());
+  if (pos.size(0) == 0) return out;
+  dispatch_params(pos, idx.size(1), box, periodic, kernel, h, 0, 0, 0, 0, 0, 0, 0, gravity,
+                  [&](auto dim_tag, auto kernel_tag, const auto& P) {
+                    using T = std::decay_t<decltype(P.h)>;
+                    const WallPtrs<T> ptr{pos.data_ptr<T>(), rho.data_ptr<T>(), p.data_ptr<T>(),
+                                          ptype.data_ptr<int8_t>(), idx.data_ptr<int64_t>(), out.data_ptr<T>()};
+                    run(dim_tag, kernel_tag, P, ptr);
+                  });
+  return out;
+}
+
+}  // namespace torchsph_fused

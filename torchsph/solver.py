@@ -1,0 +1,283 @@
+"""The solver of one scene on one device: right-hand side, time-step control, the step on a
+fixed neighbour list, the health check of a state, and the neighbour rebuild between steps.
+
+One step (``Solver.step``), all on the device, with no host synchronisation:
+  1. on rebuild steps: wrap periodic positions, rebuild the list, reorder the particles by cell
+     (OVERFLOW when the list or a cell is over capacity);
+  2. dt = min(cfl h / max(c + |v|), force_cfl sqrt(h / max|a|), viscous_cfl h^2 / nu), or the
+     fixed ``solver.dt``, clipped so that the step ends exactly on ``t_stop``;
+  3. the integrator's stages (torchsph.integrators) over the right-hand side: the scene's
+     boundary, then the sum of its terms (or the fused kernel, torchsph.fused);
+  4. the health check of the new state (``health``) and the skin check (SKIN when a particle
+     moved more than half the skin since the last rebuild): flag bits of torchsph.errors;
+  5. the carry update (t, dt, step, flags, amax, bad_step; torchsph.state.Carry).
+
+Execution paths (all the same arithmetic; ``tests/test_performance_paths.py`` checks they agree):
+  eager          plain torch ops (solver.compile=false)
+  compiled       torch.compile (inductor: fused C++/OpenMP loops on CPUs, fused Triton kernels
+                 on GPUs) of the right-hand side and of the stage update (solver.compile=true,
+                 compile_scope=rhs), or of the whole step (compile_scope=step)
+  CUDA graphs    the compiled step captured once and replayed (solver.cuda_graphs, default on
+                 for compiled CUDA runs; torchsph.graphs): one launch per step, what small N needs.
+"""
+from __future__ import annotations
+
+import torch
+
+from .errors import DENSITY, LOST, NAN, OVERFLOW, SKIN
+from .execution import (configure_torch, profile_label, resolve_backend, resolve_compile, resolve_compile_scope,
+                        resolve_cuda_graphs, resolve_interactions)
+from .graphs import GraphExecutor
+from .integrators import advance, apply_eos, make_integrator
+from .neighbors import NeighborSearch
+from .state import FLUID, Carry, ParticleState
+from .terms import make_pairs
+
+
+class Solver:
+    """Right-hand side, integrator and time-step control of one scene on one device.
+
+    Public callables: ``rhs`` (the raw right-hand side), ``rhs_fn`` and ``update_fn`` (the
+    right-hand side and stage update as they run, compiled under compile_scope=rhs), ``wrap``
+    (periodic wrap of positions as it runs), ``step_on_list`` (the raw step on a fixed list),
+    ``step`` (one step, rebuild included), ``graphs`` (the GraphExecutor in use, or None).
+    """
+
+    def __init__(self, scene, solver_cfg, device="cpu", dtype=torch.float32, density_bounds=(0.5, 2.0)):
+        self.scene = scene
+        self.cfg = solver_cfg
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.compiled = resolve_compile(getattr(solver_cfg, "compile", False), self.device)
+        configure_torch(self.compiled)
+        self.kernel = scene.kernel  # the scene's kernel and smoothing length (m), made once (scenes.discretise)
+        self.h = scene.h
+        if solver_cfg.kernel != scene.kernel.name or abs(solver_cfg.h_over_dx * scene.dx - scene.h) > 1e-12 * scene.h:
+            raise ValueError(f"scene {scene.name!r} was built for kernel {scene.kernel.name}, h = {scene.h:.6g} m; "
+                             f"this solver config asks {solver_cfg.kernel}, h = {solver_cfg.h_over_dx} dx")
+        self.integrate, self.stages = make_integrator(solver_cfg.integrator)
+        self.backend, self.backend_reason = resolve_backend(solver_cfg.neighbors, self.device)
+        self.skin = solver_cfg.skin * self.h
+        self.density_bounds = density_bounds
+        self.graphs: GraphExecutor | None = None
+        self._make_search()
+        self.use_graphs = resolve_cuda_graphs(getattr(solver_cfg, "cuda_graphs", None), self.device, self.compiled)
+        # the "cuda" neighbour op has no host sync and can sit inside a graph; the torch backend
+        # (bincount sizes its output on the host) rebuilds eagerly between graph replays
+        self.graph_rebuild = self.use_graphs and self.backend == "cuda" and \
+            bool(getattr(solver_cfg, "graph_rebuild", True))
+        self._consts = {}
+        self.fused, self._fused_ops, self.interactions, self.interactions_reason = resolve_interactions(
+            str(getattr(solver_cfg, "interactions", "pairs")), scene, scene.kernel.name, self.h, self.device,
+            threads_per_row=int(getattr(solver_cfg, "threads_per_row", 1)))
+        self.rhs_fn, self.update_fn, self.wrap = self.rhs, self.advance, self.scene.domain.wrap
+        if self.compiled:
+            self.rhs_fn = torch.compile(self.rhs, dynamic=False, fullgraph=True)
+            self.update_fn = torch.compile(self.advance, dynamic=False, fullgraph=True)
+            if self.scene.domain.any_periodic:
+                self.wrap = torch.compile(self.scene.domain.wrap, dynamic=False, fullgraph=True)
+        # compile scope "step": the whole step as one compiled graph -- dt, RK stages, checks and
+        # carry update, and under CUDA graphs also the rebuild (wrap, list, reorder) and the
+        # packing into the static buffers -- so that inductor fuses the many small elementwise
+        # ops and reductions that run eagerly under "rhs" (about 140 kernels per step on a GPU,
+        # the per-step floor at small N); longer compile. "rhs": right-hand side and stage update only.
+        self.compile_scope = resolve_compile_scope(getattr(solver_cfg, "compile_scope", "rhs"), self.compiled,
+                                                   self.use_graphs, self.fused is not None)
+        self._step_on_list = self.step_on_list
+        if self.compiled and self.compile_scope == "step":
+            # one compiled region, not nested ones: the parts run raw inside it
+            self.rhs_fn, self.update_fn, self.wrap = self.rhs, self.advance, self.scene.domain.wrap
+            self._step_on_list = torch.compile(self.step_on_list, dynamic=False, fullgraph=True)
+
+    def execution(self) -> dict:
+        """The resolved execution path, with the reasons for the auto choices (run_summary.json)."""
+        return {"interactions": self.interactions, "interactions_reason": self.interactions_reason,
+                "neighbors": self.backend, "neighbors_reason": self.backend_reason, "compiled": self.compiled,
+                "compile_scope": self.compile_scope, "cuda_graphs": self.use_graphs}
+
+    def _make_search(self):
+        cutoff = self.kernel.support * self.h + self.skin
+        self.search = NeighborSearch(self.scene.domain, cutoff, self.backend, self.cfg.cell_hash,
+                                     self.cfg.neighbor_safety)
+        self.graphs = None  # capacities or cutoff changed: recapture
+
+    def set_skin(self, skin: float) -> None:
+        """Use neighbour skin ``skin`` (m) from now on (a new search; graphs are recaptured)."""
+        self.skin = float(skin)
+        self._make_search()
+
+    def _const(self, name, values, dtype=None):
+        """Small constant tensors on the device, made once (no host->device copy per step, which a
+        CUDA graph capture would forbid)."""
+        key = (name, dtype)
+        c = self._consts.get(key)
+        if c is None:
+            c = torch.tensor(values, dtype=dtype, device=self.device)
+            self._consts[key] = c
+        return c
+
+    # -- physics ------------------------------------------------------------------------------
+    def rhs(self, s: ParticleState, t, nbrs):
+        """(state with the boundary applied, Rates): the right-hand side L(s, t) on list ``nbrs``."""
+        if self.fused is not None:
+            return self.fused(s, nbrs, self._fused_ops, t)
+        pr = make_pairs(s.pos, nbrs, self.kernel, self.h, self.scene.domain)
+        if self.scene.boundary is not None:
+            s = self.scene.boundary(s, pr)
+        rates = None
+        for term in self.scene.terms:
+            r = term(s, pr, t)
+            rates = r if rates is None else rates + r
+        return s, rates
+
+    def advance(self, s: ParticleState, r, dt) -> ParticleState:
+        """The stage update s + dt L(s) with the scene's EOS (torchsph.integrators.advance)."""
+        return advance(s, r, dt, self.scene.eos)
+
+    def apply_eos(self, s: ParticleState) -> ParticleState:
+        """The scene's EOS after a blend of stages (torchsph.integrators.apply_eos)."""
+        return apply_eos(s, self.scene.eos)
+
+    def stable_dt(self, s: ParticleState, amax: torch.Tensor) -> torch.Tensor:
+        """min of CFL (c + |v|), force and viscous limits (s), float64 device scalar."""
+        fluid = s.ptype == FLUID
+        zero = torch.zeros((), dtype=s.rho.dtype, device=s.rho.device)
+        vmax = torch.where(fluid, torch.linalg.vector_norm(s.vel, dim=1), zero).max()
+        cmax = torch.where(fluid, s.cs, zero).max()
+        dt = self.cfg.cfl * self.h / (cmax + vmax).double()
+        dt = torch.minimum(dt, self.cfg.force_cfl * torch.sqrt(self.h / amax.double().clamp(min=1e-30)))
+        if self.scene.nu > 0:
+            dt = dt.clamp(max=self.cfg.viscous_cfl * self.h**2 / self.scene.nu)
+        return dt
+
+    # -- health -------------------------------------------------------------------------------
+    def health(self, s: ParticleState) -> dict:
+        """Per-particle bad masks of a state, {flag bit: (N,) bool}: NAN (a non-finite position,
+        velocity, density or pressure), DENSITY (a fluid rho/rho0 outside ``density_bounds``),
+        LOST (a fluid particle outside the domain box along a non-periodic axis). No host sync."""
+        fluid = s.ptype == FLUID
+        finite = torch.isfinite(s.pos).all(1) & torch.isfinite(s.vel).all(1) & torch.isfinite(s.rho) \
+            & torch.isfinite(s.p)
+        lo, hi = self.density_bounds
+        rr = s.rho / self.scene.rho0
+        dom = self.scene.domain
+        lo_t = self._const("lo", dom.lo, s.pos.dtype)
+        hi_t = self._const("hi", dom.hi, s.pos.dtype)
+        per = self._const("per", dom.periodic)
+        out = (((s.pos < lo_t) | (s.pos > hi_t)) & ~per).any(1) & fluid
+        return {NAN: ~finite, DENSITY: fluid & ((rr < lo) | (rr > hi)), LOST: out}
+
+    def check(self, s: ParticleState) -> torch.Tensor:
+        """Error bits of a state (device int64 scalar, no sync): the ``health`` masks reduced."""
+        flags = None
+        for bit, bad in self.health(s).items():
+            f = torch.where(bad.any(), bit, 0)
+            flags = f if flags is None else flags | f
+        return flags
+
+    def count_bad(self, s: ParticleState, flags: int) -> int:
+        """Number of particles responsible for ``flags`` (host side, after a stop)."""
+        bad = None
+        for bit, mask in self.health(s).items():
+            if flags & bit:
+                bad = mask if bad is None else bad | mask
+        return 0 if bad is None else int(bad.sum())
+
+    # -- state preparation -------------------------------------------------------------------
+    def initial_state(self) -> ParticleState:
+        return self.scene.state.to(self.device, self.dtype)
+
+    def allocate(self, s: ParticleState):
+        return self.search.allocate(s.pos, self.cfg.max_neighbors)
+
+    def initial_carry(self, s: ParticleState, nbrs, t0: float = 0.0, step0: int = 0) -> Carry:
+        s = s.permute(nbrs.order)
+        s, r = self.rhs_fn(s, torch.tensor(t0, dtype=torch.float64, device=self.device), nbrs)
+        amax = self._amax(s, r)
+        dev = self.device
+        z = torch.zeros((), dtype=torch.int64, device=dev)
+        c = Carry(t=torch.tensor(t0, dtype=torch.float64, device=dev), dt=torch.zeros((), dtype=torch.float64, device=dev),
+                  step=z + step0, flags=z.clone(), amax=amax, bad_step=z - 1)
+        c.dt = self.time_step(s, c)
+        return c
+
+    def _amax(self, s, r) -> torch.Tensor:
+        """max |dv/dt| over fluid particles, float64 device scalar."""
+        fluid = s.ptype == FLUID
+        a = torch.linalg.vector_norm(r.dv_dt, dim=1) if r.dv_dt is not None else torch.zeros_like(s.rho)
+        return torch.where(fluid, a, torch.zeros_like(a)).max().double()
+
+    def time_step(self, s, carry) -> torch.Tensor:
+        if self.cfg.dt is not None:
+            return self._const("dt_fixed", self.cfg.dt, torch.float64)
+        return self.stable_dt(s, carry.amax)
+
+    # -- one step --------------------------------------------------------------------------
+    def step(self, s: ParticleState, nbrs, ref_pos, carry: Carry, t_stop: torch.Tensor, rebuild: bool,
+             live: bool = False):
+        """One time step towards t_stop; returns (s, nbrs, ref_pos, carry). No host sync.
+
+        With CUDA graphs the step is one graph replay on static buffers; the returned tensors are
+        fresh copies, safe to keep, unless ``live``: then they are the static buffers themselves
+        (no copy at all), which the next step overwrites. A loop that passes each step's outputs
+        to the next step runs live and calls ``own`` on what it keeps."""
+        if self.use_graphs:
+            g = self.graphs
+            if g is None or not g.matches(s, nbrs):
+                g = self.graphs = GraphExecutor(self, s, nbrs)
+            return g.step(s, nbrs, ref_pos, carry, t_stop, rebuild, live)
+        if rebuild:
+            with profile_label("torchsph.neighbors"):
+                s = s.replace(pos=self.wrap(s.pos))
+                nbrs = self.search.update(s.pos, nbrs)
+                s = s.permute(nbrs.order)
+            ref_pos = s.pos
+            carry = Carry(carry.t, carry.dt, carry.step, carry.flags | torch.where(nbrs.overflow, OVERFLOW, 0),
+                          carry.amax, carry.bad_step)
+        s_new, new = self._step_on_list(s, nbrs, ref_pos, carry, t_stop)
+        return s_new, nbrs, ref_pos, new
+
+    def own(self, s: ParticleState, nbrs, ref_pos, carry: Carry):
+        """Copies of what a ``live`` step returned (unchanged when it returned copies already)."""
+        if self.graphs is not None:
+            return self.graphs.own(s, nbrs, ref_pos, carry)
+        return s, nbrs, ref_pos, carry
+
+    def step_on_list(self, s: ParticleState, nbrs, ref_pos, carry: Carry, t_stop: torch.Tensor):
+        """The step on a fixed neighbour list (raw, never compiled itself): dt, the integrator's
+        stages, checks, carry update. Returns (s, carry)."""
+        flags = carry.flags
+        dt_stab = self.time_step(s, carry)
+        remaining = (t_stop - carry.t).clamp(min=0.0)
+        last = dt_stab >= remaining
+        dt = torch.minimum(dt_stab, remaining)
+
+        def rhs(st, t):
+            with profile_label("torchsph.interactions"):
+                return self.rhs_fn(st, t, nbrs)
+
+        def update(st, r, dt_):
+            with profile_label("torchsph.update"):
+                return self.update_fn(st, r, dt_)
+
+        def eos(st):
+            with profile_label("torchsph.update"):
+                return self.apply_eos(st)
+
+        s_new, r0 = self.integrate(rhs, update, s, carry.t, dt, eos)
+        moved = dt > 0
+        disp = self.scene.domain.displacement(s_new.pos - ref_pos)
+        skin_bad = (disp * disp).sum(1).max() > (0.5 * self.skin) ** 2
+        flags = flags | self.check(s_new) | torch.where(skin_bad, SKIN, 0)
+        bad_step = torch.where((flags != 0) & (carry.bad_step < 0), carry.step, carry.bad_step)
+        new = Carry(t=torch.where(last, t_stop, carry.t + dt), dt=torch.where(moved, dt_stab, carry.dt),
+                    step=carry.step + moved.to(torch.int64), flags=flags,
+                    amax=torch.where(moved, self._amax(s, r0), carry.amax.double()), bad_step=bad_step)
+        return s_new, new
+
+    def grow(self, s: ParticleState, nbrs, flags: int):
+        """After a recoverable flag: enlarge the neighbour capacity or the skin."""
+        if flags & SKIN:
+            self.set_skin(max(2.0 * self.skin, 0.05 * self.h))
+            return self.search.allocate(s.pos, nbrs.max_neighbors, nbrs.cell_capacity)
+        return self.search.grow(nbrs, s.pos)
