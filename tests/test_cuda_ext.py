@@ -77,7 +77,8 @@ def inputs(kind: str, dim: int, periodic: bool, dtype, device, seed: int):
     if kind == "lattice":
         dx = 0.02 if dim == 2 else 0.04
         return dom, lattice_pos(dom, dx, dtype, device, gen), 2.6 * dx
-    n = 3000 if dim == 2 else 4000
+    # clustered 3D: four clusters of 400 particles, most of each within one cutoff (rows of hundreds)
+    n = 3000 if dim == 2 else (4000 if kind == "random" else 1600)
     fn = random_pos if kind == "random" else clustered_pos
     return dom, fn(dom, n, dtype, device, gen), 0.05 if dim == 2 else 0.1
 
