@@ -79,7 +79,7 @@ def test_cli_writes_all_files(tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     for name in ("trajectory.h5", "trajectory.xdmf", "diagnostics.csv", "pressure_field.png", "front_position.png",
-                 "wall_pressure_P1.png", "config.yaml"):
+                 "wall_pressure_P1.png", "wall_pressure_P2.png", "config.yaml"):
         assert (out / name).exists(), name
     d = read_table(out / "diagnostics.csv")
     for col in ("time", "step", "dt", "kinetic_energy", "mass", "max_speed", "front_x", "p_wall_P1"):
@@ -122,7 +122,7 @@ def test_wall_sensors_read_the_hydrostatic_pressure_of_a_tank_at_rest():
     import torch
 
     from torchsph.app import build
-    from torchsph.scenes.dam_break import P1_HALF_SEGMENT, P1_HEIGHT
+    from torchsph.scenes.dam_break import LOW_OFFSET, P1_HALF_SEGMENT, P1_HEIGHT, SPAN_LENGTH
 
     sim = build(compose(["scene.H_over_dx=20", "scene.column_length=1.0", "scene.tank_length=1.0"]))
     sim.runner.start()
@@ -139,6 +139,9 @@ def test_wall_sensors_read_the_hydrostatic_pressure_of_a_tank_at_rest():
     assert d["p_P1_force"] == pytest.approx(exact_rows, rel=0.04)
     assert d["p_P1_force"] < exact_rows  # the lattice moment: low, never high
     assert d["runup"] == pytest.approx(1.0 - 0.5 * dx, abs=1e-6)  # the top row of the water
+    # the probes placed as published simulations place theirs: a point at 0.2 H, a span below P1
+    assert d["p_P1_low"] == pytest.approx(rho_g * (1.0 - (P1_HEIGHT - LOW_OFFSET)), rel=0.01)
+    assert d["p_P1_span"] == pytest.approx(rho_g * (1.0 - (P1_HEIGHT - 0.5 * SPAN_LENGTH)), rel=0.02)
 
 
 @pytest.fixture(scope="module")
@@ -154,7 +157,10 @@ def test_p1_rises_when_the_run_up_passes_the_sensor(impact):
     """The P1 rise at H/dx = 20: nothing at P1 until the run-up jet along the wall passes the
     sensor's height (measured t* = 2.569), then the rise to 0.1 rho g H at t* = 2.686 (Shepard) and
     2.702 (wall force); margins of two frames (0.06 in t*). The jet at P1 is thin and fast, so the
-    rise is late against Buchner's experiment (t* = 2.47 to 0.1): docs/validation.md, dam break."""
+    rise is late against Buchner's experiment (t* = 2.47 to 0.1): docs/validation.md, dam break.
+    The probes placed lower, as published simulations place theirs, see the flow turning in the
+    corner long before: the point at 0.2 H rises to 0.1 at t* = 2.444, the span 0.117-0.267 H
+    (with 2h) at 2.376 (measured)."""
     d = impact
     ts = d["time"] * SQRT_G
     rho_g = 1000.0 * 9.81
@@ -165,6 +171,9 @@ def test_p1_rises_when_the_run_up_passes_the_sensor(impact):
         assert np.all(np.abs(d[sensor][before]) < 0.01 * rho_g), sensor
     assert _crossing(ts, d["p_wall_P1"] / rho_g, 0.1) == pytest.approx(2.686, abs=0.06)
     assert _crossing(ts, d["p_P1_force"] / rho_g, 0.1) == pytest.approx(2.702, abs=0.06)
+    assert _crossing(ts, d["p_P1_low"] / rho_g, 0.1) == pytest.approx(2.444, abs=0.06)
+    assert _crossing(ts, d["p_P1_span"] / rho_g, 0.1) == pytest.approx(2.376, abs=0.06)
+    assert _crossing(ts, d["p_P1_low"] / rho_g, 0.1) < _crossing(ts, d["p_wall_P1"] / rho_g, 0.1) - 0.15
 
 
 @pytest.mark.parametrize("override, message", [("scene.wall_sensor=transducer", "scene.wall_sensor must be one of"),

@@ -2,6 +2,7 @@
 (scene -> solver), the shared tank opening, and a user's scene module outside the package."""
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
@@ -51,6 +52,20 @@ def test_scene_carries_h_and_kernel_the_solver_uses():
     assert sc.kernel.name == "cubic_spline" and sc.kernel.dim == 2
     sol = Solver(sc, cfg.solver)
     assert sol.h == sc.h and sol.kernel is sc.kernel
+
+
+def test_quintic_kernel_runs_a_tank_at_rest_on_the_pair_path(tmp_path):
+    """The quintic spline (support 3h) sizes the neighbour search by its own support and, which
+    the fused kernel does not know, runs on the pair path; a tank at rest stays at rest."""
+    from torchsph.app import run
+
+    cfg = compose(["scene=hydrostatic", "scene.resolution=8", "scene.t_end=0.05", "solver.h_over_dx=1.0",
+                   "solver.kernel=quintic_spline", "output.plots=false", "output.trajectory=false"])
+    res = run(cfg, tmp_path / "q", progress=False)
+    summary = json.loads((tmp_path / "q" / "run_summary.json").read_text())
+    assert summary["interactions"] == "pairs" and "quintic_spline" in summary["interactions_reason"]
+    assert max(res.diagnostics["max_speed"]) < 0.05 * math.sqrt(9.81)
+    assert res.diagnostics["mass"][-1] == pytest.approx(res.diagnostics["mass"][0], rel=1e-6)
 
 
 def test_discretise_from_the_scene_resolution_and_solver_settings():

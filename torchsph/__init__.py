@@ -1,7 +1,7 @@
 """torchsph: weakly-compressible SPH in PyTorch, fast on one GPU and correct on a CPU.
 
 Modules, one per concept:
-  kernels      smoothing kernels (cubic_spline, wendland_c2), value and gradient
+  kernels      smoothing kernels (cubic_spline, wendland_c2, quintic_spline), value and gradient
   neighbors    cell-list neighbour search (allocate / update, overflow as a value)
   eos          equations of state (tait, polynomial, ideal_gas)
   terms        physics terms: pure functions of state and neighbours returning rates

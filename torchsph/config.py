@@ -20,7 +20,7 @@ from .errors import ConfigError
 
 @dataclass
 class SolverConfig:
-    kernel: str = "wendland_c2"  # cubic_spline | wendland_c2
+    kernel: str = "wendland_c2"  # cubic_spline | wendland_c2 | quintic_spline (support 3h: use h_over_dx ~ 1)
     h_over_dx: float = 1.3  # smoothing length h = h_over_dx * dx
     integrator: str = "tvd_rk3"  # tvd_rk3 (3 evaluations a step) | symplectic (2) | euler (1)
     cfl: float = 0.25  # dt <= cfl * h / (c + |v|)_max

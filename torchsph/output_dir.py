@@ -24,7 +24,7 @@ from .config import ConfigError
 # what a torchsph run writes into its folder (any of them present: the folder holds a run)
 RESULT_FILES = ("trajectory.h5", "trajectory.xdmf", "diagnostics.csv", "probes.csv", "checkpoint.pt",
                 "last_good.pt", "run_summary.json", "config.yaml", "pressure_field.png", "front_position.png",
-                "wall_pressure_P1.png", "probes.png")
+                "wall_pressure_P1.png", "wall_pressure_P2.png", "probes.png")
 HYDRA_FILES = (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml")
 
 

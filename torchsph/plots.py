@@ -55,7 +55,7 @@ def field_snapshots(traj_path: Path, out_png: Path, times, field: str = "pressur
 
 
 def dam_break_plots(outdir: Path, c) -> None:
-    """Pressure field at four times, the surge front against the reference, P1 against Buchner."""
+    """Pressure field at four times, the surge front against the reference, P1 and P2 against Buchner."""
     outdir = Path(outdir)
     H, g = c.H, c.g
     ts = np.sqrt(g / H)
@@ -78,13 +78,20 @@ def dam_break_plots(outdir: Path, c) -> None:
     fig.savefig(outdir / "front_position.png", dpi=110)
     plt.close(fig)
     exp = load_csv("dambreak_buchner2002_wall_pressure_exp.csv")
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    ax.plot(exp["trixi_t"], exp["trixi_P1"], "o", ms=3, label="Buchner 2002, P1 (exp.)")
-    ax.plot(d["time"] * ts, d["p_wall_P1"] / (c.rho0 * g * H), "k-", label=f"torchsph H/dx={c.H_over_dx:g}")
-    ax.set_xlabel("t sqrt(g/H)")
-    ax.set_ylabel("p_P1 / (rho0 g H)")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(outdir / "wall_pressure_P1.png", dpi=110)
-    plt.close(fig)
+    for probe, height, t_col, p_col in (("P1", 0.267, "trixi_t", "trixi_P1"), ("P2", 0.973, "trixi_t_P2", "trixi_P2")):
+        col = f"p_wall_{probe}"
+        if col not in d:
+            continue
+        fig, ax = plt.subplots(figsize=(6, 4.5))
+        t_exp, p_exp = np.asarray(exp[t_col], dtype=float), np.asarray(exp[p_col], dtype=float)
+        keep = np.isfinite(t_exp) & np.isfinite(p_exp)
+        ax.plot(t_exp[keep], p_exp[keep], "o", ms=3, label=f"Buchner 2002, {probe} (exp.)")
+        ax.plot(d["time"] * ts, d[col] / (c.rho0 * g * H), "k-", label=f"torchsph H/dx={c.H_over_dx:g}")
+        ax.set_xlabel("t sqrt(g/H)")
+        ax.set_ylabel(f"p_{probe} / (rho0 g H)")
+        ax.set_title(f"right wall, y = {height:g} H ({c.wall_sensor} sensor)", fontsize=10)
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(outdir / f"wall_pressure_{probe}.png", dpi=110)
+        plt.close(fig)

@@ -5,7 +5,9 @@ over model variants, sensors and resolutions.
 Every run records, per output frame, the pressure at P1 by each sensor of the scene
 (``torchsph.scenes.dam_break``: Shepard interpolation at the wall face with h and with 2h, the
 extrapolated pressure of the wall particles behind the sensor, the mean pressure of the fluid
-within one kernel radius of the wall face, the normal force of the fluid on the wall there), the
+within one kernel radius of the wall face, the normal force of the fluid on the wall there, and
+two sensors placed as published simulations of this case place theirs: at y = 0.2 H, and over
+0.117-0.267 H with 2h), the
 pressure at P2, the run-up height at the wall and the vertical velocity of the fluid at P1. For
 each (variant, resolution) this script reports, in units of rho g H,
   * the P1 window means over t* = t sqrt(g/H) in 2.3-2.6 (impact), 2.6-3, 3-4, 4-5 (plateau),
@@ -48,7 +50,8 @@ from torchsph.io import read_table, write_report  # noqa: E402
 from validate_dam_break import RISE, WINDOWS, evaluate, exp_series, p1_figures  # noqa: E402
 
 G, H, RHO0 = 9.81, 1.0, 1000.0
-SENSORS = ("p_wall_P1", "p_P1_shepard", "p_P1_shepard_2h", "p_P1_wall", "p_P1_fluid", "p_P1_force")
+SENSORS = ("p_wall_P1", "p_P1_shepard", "p_P1_shepard_2h", "p_P1_wall", "p_P1_fluid", "p_P1_force", "p_P1_low",
+           "p_P1_span")
 # model variants: Hydra overrides on top of the scene's defaults
 VARIANTS = {
     "default": [],
@@ -119,7 +122,8 @@ def plot_run(outdir: Path, png: Path, title: str) -> None:
                 label="Shepard at the face, every step")
     for k, lab in (("p_P1_shepard", "Shepard at the face (h)"), ("p_P1_shepard_2h", "Shepard at the face (2h)"),
                    ("p_P1_wall", "wall particles (Adami)"), ("p_P1_fluid", "fluid within 2h of the wall"),
-                   ("p_P1_force", "force on the wall")):
+                   ("p_P1_force", "force on the wall"), ("p_P1_low", "Shepard at y = 0.2 H (h)"),
+                   ("p_P1_span", "Shepard over 0.117-0.267 H (2h)")):
         if k in d:
             ax.plot(ts, d[k] * scale, "-", lw=1.2, label=lab)
     ax.set_ylabel("p_P1 / (rho g H)")
@@ -237,7 +241,7 @@ def report(records, args, dev_name) -> str:
     for r in records:
         variant = r["variant"] + (" (sensors from its trajectory)" if r.get("sensors_recomputed_from") else "")
         for k, s in r["sensors"].items():
-            if not args.all_sensors and k not in ("p_wall_P1", "p_P1_force", "probe_every_step") \
+            if not args.all_sensors and k not in ("p_wall_P1", "p_P1_force", "p_P1_low", "p_P1_span", "probe_every_step") \
                     and r["variant"] != "default":
                 continue
             lines.append(f"| {r['H_over_dx']:g} | {variant} | {k} | " + " | ".join(fmt(w) for w in s["windows"])

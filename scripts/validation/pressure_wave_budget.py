@@ -39,6 +39,8 @@ VARIANTS = {  # name -> (what changes, overrides on top of the base)
     "plain_alpha0.1": ("plain, alpha = 0.1", PLAIN + STRESS + ["scene.alpha=0.1"]),
     "plain_no_stress": ("plain, artificial stress off", PLAIN + ["scene.tensile_correction=false"]),
     "plain_cubic": ("plain, cubic spline kernel", PLAIN + STRESS + ["solver.kernel=cubic_spline"]),
+    "plain_quintic": ("plain, quintic spline, h = dx (support 3 dx)",
+                      PLAIN + STRESS + ["solver.kernel=quintic_spline", "solver.h_over_dx=1.0"]),
     "plain_h1.6": ("plain, h = 1.6 dx", PLAIN + STRESS + ["solver.h_over_dx=1.6"]),
     "plain_h1.5": ("plain, h = 1.5 dx", PLAIN + STRESS + ["solver.h_over_dx=1.5"]),
     "plain_cfl0.1": ("plain, CFL 0.1", PLAIN + STRESS + ["solver.cfl=0.1"]),
@@ -52,8 +54,9 @@ VARIANTS = {  # name -> (what changes, overrides on top of the base)
     "defaults_float64": ("defaults, float64", ["dtype=float64"]),
     "defaults_cfl0.1": ("defaults, CFL 0.1", ["solver.cfl=0.1"]),
     "defaults_cubic": ("defaults, cubic spline", ["solver.kernel=cubic_spline"]),
+    "defaults_quintic": ("defaults, quintic spline, h = dx", ["solver.kernel=quintic_spline", "solver.h_over_dx=1.0"]),
 }
-DEFAULT_VARIANTS = ["defaults", "plain", "plain_alpha0", "plain_no_stress", "plain_cubic", "plain_h1.6",
+DEFAULT_VARIANTS = ["defaults", "plain", "plain_alpha0", "plain_no_stress", "plain_cubic", "plain_quintic", "plain_h1.6",
                     "plain_cfl0.1", "plain_float64", "plain_linear_eos", "kgc_stress"]
 SIGMA = 0.004  # m, the scene's default width
 

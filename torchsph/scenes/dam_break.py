@@ -22,6 +22,11 @@ segment y = 0.267 H +- 0.025 H of the wall face x = L_tank:
   force       the normal force of the fluid on the wall particles behind the segment over the
               segment's length (``torchsph.probes.wall_force_pressure``): what a flush transducer
               measures, the momentum the fluid gives up against the wall;
+  low         the Shepard interpolation at one point LOW_OFFSET H below the sensor's height on the
+              face (P1: y = 0.2 H, where the PySPH and JAX-SPH validations of this case sample);
+  span        the Shepard interpolation with 2h, mean of 5 points from the sensor's height down
+              SPAN_LENGTH H, half a spacing inside the face (the shifted probe of Adami, Hu & Adams
+              2012, as TrixiParticles' validation places it: the experiment's centre at its top);
 (the wall-particle sensors span the segment grown by dx/2 to whole wall rows); ``runup`` = the
 run-up height at the right wall, largest y of a fluid particle within one kernel radius of it (m);
 ``vy_P1`` = mean vertical velocity of the fluid of the ``fluid`` sensor (m/s).
@@ -46,7 +51,11 @@ from . import Discretisation, Scene, register, water_tank
 P1_HEIGHT = 0.267  # probe P1 height / H (Buchner 2002: 0.16 m for H = 0.6 m)
 P2_HEIGHT = 0.973  # probe P2 height / H (Buchner 2002: 0.584 m for H = 0.6 m)
 P1_HALF_SEGMENT = 0.025  # half height of the averaging segment / H
-WALL_SENSORS = ("shepard", "shepard_2h", "wall", "fluid", "force")  # DamBreakConfig.wall_sensor
+# the probe conventions of published simulations of this case, relative to the transducer's height:
+LOW_OFFSET = 0.067  # / H: the "low" sensor sits this far below it (P1: y = 0.2 H, where PySPH and JAX-SPH sample)
+SPAN_LENGTH = 0.15  # / H: the "span" sensor covers this length below it (0.09 m at H = 0.6 m), with 2h: the
+#                     shifted probe of Adami, Hu & Adams (2012) as TrixiParticles' validation sets it up
+WALL_SENSORS = ("shepard", "shepard_2h", "wall", "fluid", "force", "low", "span")  # DamBreakConfig.wall_sensor
 
 
 @dataclass
@@ -123,7 +132,11 @@ def build(c: DamBreakConfig, d: Discretisation) -> Scene:
                 "wall": box_mean(s, s.p, (L, y0 - 0.5 * d.dx), (L + d.dx, y1 + 0.5 * d.dx), SOLID_WALL),
                 "fluid": box_mean(s, s.p, (L - rc, y0 - 0.5 * d.dx), (L, y1 + 0.5 * d.dx), FLUID),
                 "force": wall_force_pressure(s, (L, y0 - 0.5 * d.dx), (L + rc + d.dx, y1 + 0.5 * d.dx), (1.0, 0.0),
-                                             d.kernel, d.h, d.dx)}
+                                             d.kernel, d.h, d.dx),
+                "low": segment_average(s, s.p, (L, y_probe - LOW_OFFSET * H), (L, y_probe - LOW_OFFSET * H), d.kernel,
+                                       d.h, n=1),
+                "span": segment_average(s, s.p, (L - 0.5 * d.dx, y_probe - SPAN_LENGTH * H), (L - 0.5 * d.dx, y_probe),
+                                        d.kernel, 2.0 * d.h)}
 
     def diagnostics(s, t):
         fluid_x = s.pos[s.ptype == FLUID, 0]
