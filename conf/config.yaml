@@ -1,9 +1,9 @@
 # torchsph: the primary config. Every key is typed (torchsph/config.py); unknown keys are errors.
 defaults:
   - base_config
-  - run: default  # before scene: a scene config may override it (scene/shock_tube.yaml)
-  - scene: dam_break
+  - run: default  # run and solver before scene: a scene config may override them (scene/shock_tube.yaml, scene/dam_break.yaml)
   - solver: default
+  - scene: dam_break
   - output: default
   - override hydra/job_logging: stdout   # log lines on stdout, no <job>.log file: a run writes only its own files
   - _self_

@@ -2,8 +2,8 @@
 # Every key is typed (torchsph/config.py, torchsph/dataset/config.py); unknown keys are errors.
 defaults:
   - base_dataset_app
+  - solver: default   # before scene: a scene config may override it (scene/dam_break.yaml)
   - scene: dam_break
-  - solver: default
   - output: default
   - run: default
   - dataset: dam_break_2d

@@ -146,7 +146,8 @@ def test_wall_sensors_read_the_hydrostatic_pressure_of_a_tank_at_rest():
 
 @pytest.fixture(scope="module")
 def impact(tmp_path_factory):
-    """H/dx = 20 to t* = 2.8: the surge reaches the right wall (t* ~ 2.4), runs up past P1."""
+    """H/dx = 20 to t* = 2.8 with the scene's defaults (cfl 0.75): the surge reaches the right wall (t* ~ 2.4),
+    runs up past P1."""
     out = tmp_path_factory.mktemp("impact")
     res = run(compose(["scene.H_over_dx=20", f"scene.t_end={2.8 / SQRT_G}", "output.plots=false",
                        "output.trajectory=false"]), out, progress=False)
@@ -155,8 +156,8 @@ def impact(tmp_path_factory):
 
 def test_p1_rises_when_the_run_up_passes_the_sensor(impact):
     """The P1 rise at H/dx = 20: nothing at P1 until the run-up jet along the wall passes the
-    sensor's height (measured t* = 2.569), then the rise to 0.1 rho g H at t* = 2.686 (Shepard) and
-    2.702 (wall force); margins of two frames (0.06 in t*). The jet at P1 is thin and fast, so the
+    sensor's height (measured t* = 2.569), then the rise to 0.1 rho g H at t* = 2.694 (Shepard) and
+    2.704 (wall force); margins of two frames (0.06 in t*). The jet at P1 is thin and fast, so the
     rise is late against Buchner's experiment (t* = 2.47 to 0.1): docs/validation.md, dam break.
     The probes placed lower, as published simulations place theirs, see the flow turning in the
     corner long before: the point at 0.2 H rises to 0.1 at t* = 2.444, the span 0.117-0.267 H
@@ -169,8 +170,8 @@ def test_p1_rises_when_the_run_up_passes_the_sensor(impact):
     before = ts < t_runup - 0.02
     for sensor in ("p_wall_P1", "p_P1_force"):
         assert np.all(np.abs(d[sensor][before]) < 0.01 * rho_g), sensor
-    assert _crossing(ts, d["p_wall_P1"] / rho_g, 0.1) == pytest.approx(2.686, abs=0.06)
-    assert _crossing(ts, d["p_P1_force"] / rho_g, 0.1) == pytest.approx(2.702, abs=0.06)
+    assert _crossing(ts, d["p_wall_P1"] / rho_g, 0.1) == pytest.approx(2.694, abs=0.06)
+    assert _crossing(ts, d["p_P1_force"] / rho_g, 0.1) == pytest.approx(2.704, abs=0.06)
     assert _crossing(ts, d["p_P1_low"] / rho_g, 0.1) == pytest.approx(2.444, abs=0.06)
     assert _crossing(ts, d["p_P1_span"] / rho_g, 0.1) == pytest.approx(2.376, abs=0.06)
     assert _crossing(ts, d["p_P1_low"] / rho_g, 0.1) < _crossing(ts, d["p_wall_P1"] / rho_g, 0.1) - 0.15

@@ -39,6 +39,7 @@ def test_wheel_installs_configs_and_runs_from_any_folder(tmp_path):
     (wheel,) = wheels.glob("torchsph-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     assert {"torchsph/conf/config.yaml", "torchsph/conf/scene/dam_break.yaml", "torchsph/conf/run/shock_tube.yaml",
+            "torchsph/conf/solver/dam_break.yaml",
             "torchsph/scenes/dam_break.py"} <= names
     env_dir = tmp_path / "venv"
     venv.create(env_dir, system_site_packages=True, with_pip=False)

@@ -24,7 +24,7 @@ from torchsph.runner import Runner
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE = ["scene.H_over_dx=6", "scene.t_end=0.03", "scene.frame_dt=0.005", "run.checkpoint_every=0.01",
-        "output.progress=false", "output.plots=false"]
+        "output.progress=false", "output.plots=false", "solver.cfl=0.25"]  # several steps per frame
 
 
 def assert_same_run(a: Path, b: Path):
@@ -324,3 +324,38 @@ def test_one_health_check_flags_on_the_device_and_counts_on_the_host(periodic):
     assert int(sol.check(bad)) == NAN | DENSITY | (0 if periodic else LOST)
     assert sol.count_bad(bad, NAN) == 1 and sol.count_bad(bad, DENSITY) == 2
     assert sol.count_bad(bad, NAN | DENSITY | LOST) == 3 + len(lost)
+
+
+def test_spray_over_an_open_top_is_not_lost():
+    """The dam break's tank is open above (Domain.open_hi): a droplet above the top of the domain
+    box is spray that falls back, not a lost particle; past the bottom or a side it is lost. A
+    closed box (the hydrostatic tank) loses it above too. (The neighbour search clamps such a
+    particle into the top cells and stays exact: tests/test_neighbors.py.)"""
+    from torchsph.app import build_scene
+    from torchsph.domain import Domain
+    from torchsph.solver import Solver
+    from torchsph.state import FLUID
+
+    with pytest.raises(ValueError, match="open_hi flags must match"):
+        Domain((0.0, 0.0), (1.0, 1.0), open_hi=(True,))
+    with pytest.raises(ValueError, match="periodic axis has no open side"):
+        Domain((0.0, 0.0), (1.0, 1.0), periodic=(False, True), open_hi=(False, True))
+    for scene, open_top in (("dam_break", True), ("hydrostatic", False)):
+        cfg = compose([f"scene={scene}", "scene.H_over_dx=8" if scene == "dam_break" else "scene.resolution=8"])
+        sol = Solver(build_scene(cfg), cfg.solver, "cpu", torch.float64, (0.5, 2.0))
+        s = sol.initial_state()
+        dom = sol.scene.domain
+        assert dom.open_hi == (False, open_top)
+        f = torch.nonzero(s.ptype == FLUID).flatten()
+        pos = s.pos.clone()
+        pos[f[0], 1] = dom.hi[1] + 2.0  # above the box: two droplets close together
+        pos[f[1], 1] = dom.hi[1] + 2.0
+        pos[f[1], 0] = pos[f[0], 0] + 0.5 * sol.h
+        up = s.replace(pos=pos)
+        assert sol.health(up)[LOST].nonzero().flatten().tolist() == ([] if open_top else [int(f[0]), int(f[1])])
+        pos = s.pos.clone()
+        pos[f[2], 1] = dom.lo[1] - 1.0
+        assert sol.health(s.replace(pos=pos))[LOST].nonzero().flatten().tolist() == [int(f[2])]
+        pos = s.pos.clone()
+        pos[f[3], 0] = dom.hi[0] + 1.0
+        assert sol.health(s.replace(pos=pos))[LOST].nonzero().flatten().tolist() == [int(f[3])]

@@ -68,6 +68,18 @@ def test_quintic_kernel_runs_a_tank_at_rest_on_the_pair_path(tmp_path):
     assert res.diagnostics["mass"][-1] == pytest.approx(res.diagnostics["mass"][0], rel=1e-6)
 
 
+def test_a_scene_brings_its_solver_settings():
+    """scene=dam_break selects conf/solver/dam_break.yaml (cfl 0.75, the rest the defaults); other
+    scenes keep the general cfl 0.25; the command line still wins over the scene's choice."""
+    base = compose(["scene=hydrostatic"]).solver
+    db = compose(["scene=dam_break"]).solver
+    assert base.cfl == 0.25 and db.cfl == 0.75
+    assert {k: v for k, v in db.items() if k != "cfl"} == {k: v for k, v in base.items() if k != "cfl"}
+    assert compose(["scene=dam_break", "solver.cfl=0.3"]).solver.cfl == 0.3
+    assert compose(["scene=dam_break", "solver=default"]).solver.cfl == 0.25
+    assert compose(["scene=pressure_wave"]).solver.cfl == 0.25
+
+
 def test_discretise_from_the_scene_resolution_and_solver_settings():
     cfg = compose(["scene=shock_tube", "scene.resolution=100", "solver.integrator=euler"])
     from omegaconf import OmegaConf

@@ -122,7 +122,7 @@ def test_high_sound_speed_at_the_cfl_limit_needs_density_diffusion(tmp_path):
 
 
 def test_dam_break_at_the_cfl_limit_matches_the_small_step(tmp_path):
-    """A small CFL margin: the dam break at solver.cfl = 1 (dt 4x the default's) runs through the
+    """A small CFL margin: the dam break at solver.cfl = 1 (dt 4x that of cfl 0.25) runs through the
     right-wall impact (t* = 3, H/10) and its front stays within 0.01 H of the cfl = 0.25 run
     (measured 0.004 H; results/validation/stability_cfl.md has H/20 to t* = 5.5)."""
     fronts = {}

@@ -2,7 +2,9 @@
 
 Non-periodic axes only bound the cell grid (particles outside it are clamped into the border
 cells, which keeps the neighbour search exact, see ``neighbors``); periodic axes wrap positions
-and use minimum-image pair displacements.
+and use minimum-image pair displacements. A fluid particle outside the box along a non-periodic
+axis is lost (the solver's LOST check), except past the upper side of an axis marked ``open_hi``:
+the open top of a tank, where spray from a run-up jet may fly above the walls and fall back.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ class Domain:
     lo: tuple[float, ...]
     hi: tuple[float, ...]
     periodic: tuple[bool, ...] = ()
+    open_hi: tuple[bool, ...] = ()  # per axis: the upper side is open (no LOST past hi there)
 
     def __post_init__(self):
         if len(self.lo) != len(self.hi):
@@ -24,6 +27,12 @@ class Domain:
             object.__setattr__(self, "periodic", (False,) * len(self.lo))
         if len(self.periodic) != len(self.lo):
             raise ValueError("domain periodic flags must match its dimension")
+        if not self.open_hi:
+            object.__setattr__(self, "open_hi", (False,) * len(self.lo))
+        if len(self.open_hi) != len(self.lo):
+            raise ValueError("domain open_hi flags must match its dimension")
+        if any(o and per for o, per in zip(self.open_hi, self.periodic)):
+            raise ValueError("a periodic axis has no open side (open_hi and periodic on the same axis)")
         if any(h <= l for l, h in zip(self.lo, self.hi)):
             raise ValueError(f"empty domain: lo={self.lo}, hi={self.hi}")
 

@@ -13,7 +13,7 @@ by the host once per chunk:
   SKIN      a particle moved more than half the neighbour skin since the last rebuild (handled:
             the skin is doubled and the chunk redone)
   DENSITY   a fluid density left ``run.density_bounds`` * rho0
-  LOST      a fluid particle left the domain box
+  LOST      a fluid particle left the domain box (through a closed side)
 """
 from __future__ import annotations
 

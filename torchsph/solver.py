@@ -154,7 +154,8 @@ class Solver:
     def health(self, s: ParticleState) -> dict:
         """Per-particle bad masks of a state, {flag bit: (N,) bool}: NAN (a non-finite position,
         velocity, density or pressure), DENSITY (a fluid rho/rho0 outside ``density_bounds``),
-        LOST (a fluid particle outside the domain box along a non-periodic axis). No host sync."""
+        LOST (a fluid particle outside the domain box along a non-periodic axis, not counting the
+        upper side of an ``open_hi`` axis). No host sync."""
         fluid = s.ptype == FLUID
         finite = torch.isfinite(s.pos).all(1) & torch.isfinite(s.vel).all(1) & torch.isfinite(s.rho) \
             & torch.isfinite(s.p)
@@ -164,7 +165,8 @@ class Solver:
         lo_t = self._const("lo", dom.lo, s.pos.dtype)
         hi_t = self._const("hi", dom.hi, s.pos.dtype)
         per = self._const("per", dom.periodic)
-        out = (((s.pos < lo_t) | (s.pos > hi_t)) & ~per).any(1) & fluid
+        closed_hi = self._const("closed_hi", tuple(not o for o in dom.open_hi))
+        out = (((s.pos < lo_t) | ((s.pos > hi_t) & closed_hi)) & ~per).any(1) & fluid
         return {NAN: ~finite, DENSITY: fluid & ((rr < lo) | (rr > hi)), LOST: out}
 
     def check(self, s: ParticleState) -> torch.Tensor:

@@ -271,7 +271,7 @@ def apply_state_params(cfg, c, scene, params: dict, seed: int):
         from ..domain import Domain
 
         domain = Domain(tuple(float(l - s) for l, s in zip(domain.lo, cen)),
-                        tuple(float(h - s) for h, s in zip(domain.hi, cen)), domain.periodic)
+                        tuple(float(h - s) for h, s in zip(domain.hi, cen)), domain.periodic, domain.open_hi)
         shift = cen
     return dataclasses.replace(scene, state=state, domain=domain), shift
 

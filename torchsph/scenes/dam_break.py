@@ -118,9 +118,10 @@ def build(c: DamBreakConfig, d: Discretisation) -> Scene:
         Gravity(g),
     )
     pad = tank.pad
-    # open top: spray from the run-up jet may rise above the walls (at H/dx = 80 it passes 3 H at
-    # t* = 4.35) and falls back; the domain box (cell grid, LOST check) extends to twice the wall height
-    domain = Domain((-pad, -pad), (c.tank_length + pad, 2.0 * c.tank_height + pad))
+    # open top: spray from the run-up jet rises above the walls (at H/dx = 80 past 3 H at t* = 4.35,
+    # at H/dx = 160 a droplet past 6 H at t* = 4.98) and falls back. The cell grid reaches twice the
+    # wall height; above it a particle sits in the top cells (the search stays exact) and is not lost
+    domain = Domain((-pad, -pad), (c.tank_length + pad, 2.0 * c.tank_height + pad), open_hi=(False, True))
     L, H = c.tank_length, c.H
     rc = d.kernel.support * d.h  # kernel support radius (m)
 
