@@ -20,7 +20,8 @@ each (variant, resolution) this script reports, in units of rho g H,
 It writes results/validation/dam_break_p1_study.{md,json}, and per run a picture of P1 by each
 sensor, P2 against the experiment and the run-up (results/validation/dam_break_p1_<variant>_H<n>.png).
 A run whose record exists in --outdir is not run again; its figures are computed again from its
-diagnostics (delete its folder to redo the run). ``--recompute NAME:H:RUN_DIR`` makes the record
+diagnostics (delete its folder to redo the run); a run that was stopped before its end continues
+from its last checkpoint (one every 0.1 simulated s). ``--recompute NAME:H:RUN_DIR`` makes the record
 of a finished run that wrote a trajectory, its sensors evaluated on the stored frames.
 
     python scripts/validation/dam_break_p1_study.py --resolutions 20 --variants default tension c0_100
@@ -45,11 +46,13 @@ ROOT = Path(__file__).resolve().parents[2]  # the repository
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from torchsph.checkpoint import CHECKPOINT  # noqa: E402
 from torchsph.io import read_table, write_report  # noqa: E402
 
 from validate_dam_break import RISE, WINDOWS, evaluate, exp_series, p1_figures  # noqa: E402
 
 G, H, RHO0 = 9.81, 1.0, 1000.0
+CHECKPOINT_EVERY_S = 0.1  # simulated seconds between the checkpoints of a run (16 to t* = 5)
 SENSORS = ("p_wall_P1", "p_P1_shepard", "p_P1_shepard_2h", "p_P1_wall", "p_P1_fluid", "p_P1_force", "p_P1_low",
            "p_P1_span")
 # model variants: Hydra overrides on top of the scene's defaults
@@ -164,11 +167,18 @@ def run_one(n: float, name: str, args, t_star_end: float | None = None) -> dict:
     if rec_path.exists():  # the run is kept; its figures are computed again from its diagnostics
         return {**json.loads(rec_path.read_text()), **analyse(outdir)}
     t_end = (t_star_end or args.t_star_end) / math.sqrt(G / H)
+    # a checkpoint every CHECKPOINT_EVERY_S simulated seconds: a run that was stopped (a killed job,
+    # a machine that went away) continues from its last checkpoint when the script is run again
+    resume = (outdir / CHECKPOINT).exists()
     ov = [f"scene.H_over_dx={n:g}", f"scene.t_end={t_end}", f"device={args.device}", f"dtype={args.dtype}",
-          "output.trajectory=false", "output.plots=false", "run.overwrite=true"] + VARIANTS[name] + list(args.extra)
+          "output.trajectory=false", "output.plots=false", f"run.checkpoint_every={CHECKPOINT_EVERY_S}",
+          "run.resume=true" if resume else "run.overwrite=true"] + VARIANTS[name] + list(args.extra)
+    if resume:
+        print(f"{outdir.name}: continuing from its checkpoint", file=sys.stderr, flush=True)
     res = run(compose(ov), outdir, progress=sys.stderr.isatty())
     rec = {"H_over_dx": n, "variant": name, "overrides": VARIANTS[name] + list(args.extra), "particles": res.particles,
-           "steps": res.steps, "wall_s": res.wall_s, **analyse(outdir)}
+           "steps": res.steps, "wall_s": res.wall_s, **({"wall_s_note": "the last segment of a resumed run"}
+                                                      if resume else {}), **analyse(outdir)}
     tmp = rec_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(rec, indent=1))
     tmp.replace(rec_path)
