@@ -23,14 +23,11 @@ class Domain:
     def __post_init__(self):
         if len(self.lo) != len(self.hi):
             raise ValueError("domain lo and hi must have the same length")
-        if not self.periodic:
-            object.__setattr__(self, "periodic", (False,) * len(self.lo))
-        if len(self.periodic) != len(self.lo):
-            raise ValueError("domain periodic flags must match its dimension")
-        if not self.open_hi:
-            object.__setattr__(self, "open_hi", (False,) * len(self.lo))
-        if len(self.open_hi) != len(self.lo):
-            raise ValueError("domain open_hi flags must match its dimension")
+        for name in ("periodic", "open_hi"):  # per-axis flags, all False when not given
+            flags = getattr(self, name) or (False,) * len(self.lo)
+            if len(flags) != len(self.lo):
+                raise ValueError(f"domain {name} flags must match its dimension")
+            object.__setattr__(self, name, tuple(flags))
         if any(o and per for o, per in zip(self.open_hi, self.periodic)):
             raise ValueError("a periodic axis has no open side (open_hi and periodic on the same axis)")
         if any(h <= l for l, h in zip(self.lo, self.hi)):

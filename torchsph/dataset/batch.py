@@ -113,6 +113,8 @@ def combine(scenes, h: float) -> tuple[object, Layout]:
     parts["pid"] = torch.arange(start)
     lo = tuple(float(min(b[0][a] for b in boxes)) for a in range(dim))
     hi = tuple(float(max(b[1][a] for b in boxes)) for a in range(dim))
+    # the combined box is closed on every side (no open_hi): each member is held to its own box at
+    # every frame (member_violations), and a member whose spray leaves it runs solo in its own domain
     scene = dataclasses.replace(first, state=ParticleState(**parts), domain=Domain(lo, hi, first.domain.periodic),
                                 diagnostics=None, plots=None, probes=(), probe_every=0,
                                 meta={**first.meta, "batch_size": len(scenes)})

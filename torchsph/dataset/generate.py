@@ -268,10 +268,8 @@ def apply_state_params(cfg, c, scene, params: dict, seed: int):
 
             e = GaussianDeposition((0.0, 0.0), c.sigma, float(scene.meta["e0"])).energy(state.pos)
             state = state.replace(e=e, p=scene.eos.pressure(state.rho, e), cs=scene.eos.sound_speed(state.rho, e))
-        from ..domain import Domain
-
-        domain = Domain(tuple(float(l - s) for l, s in zip(domain.lo, cen)),
-                        tuple(float(h - s) for h, s in zip(domain.hi, cen)), domain.periodic, domain.open_hi)
+        domain = dataclasses.replace(domain, lo=tuple(float(l - s) for l, s in zip(domain.lo, cen)),
+                                     hi=tuple(float(h - s) for h, s in zip(domain.hi, cen)))
         shift = cen
     return dataclasses.replace(scene, state=state, domain=domain), shift
 
