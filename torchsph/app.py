@@ -330,9 +330,12 @@ def run(cfg, outdir, progress: bool | None = None) -> RunResult:
     With ``run.checkpoint_every`` (simulated s) or ``run.checkpoint_every_steps`` a checkpoint is
     written at the first output frame past each interval and at the end; ``run.resume`` continues
     from one (see torchsph.checkpoint and docs/robustness.md). On a blow-up the state at the start
-    of the failed frame is saved as ``last_good.pt`` and SimulationError is raised.
+    of the failed frame is saved as ``last_good.pt`` and SimulationError is raised. A new run into
+    a folder that holds another run's results is a ConfigError unless ``run.overwrite=true``, as
+    on the command line.
     """
     validate(cfg)
+    output_dir.check_not_another_run(cfg, Path(outdir))  # before any file is touched
     ck = ckpt.resolve(cfg.run.resume, Path(outdir))  # before any particle is made
     sim = build(cfg)
     restore_or_start(sim, cfg, ck)

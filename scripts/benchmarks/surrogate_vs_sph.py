@@ -97,7 +97,8 @@ def sph_default(H_over_dx: float, frames: int, frame_dt: float, device: str, out
 
     t_end = (frames - 1) * frame_dt
     cfg = compose(["scene=dam_break", f"scene.H_over_dx={H_over_dx}", f"scene.t_end={t_end}",
-                   f"output.frame_dt={frame_dt}", "output.plots=false", "output.progress=false", f"device={device}"])
+                   f"output.frame_dt={frame_dt}", "output.plots=false", "output.progress=false", f"device={device}",
+                   "run.overwrite=true"])
     res = run(cfg, outdir / f"sph_H{H_over_dx:g}", progress=False)
     with h5py.File(outdir / f"sph_H{H_over_dx:g}" / "trajectory.h5", "r") as f:
         g = f["00000"]

@@ -129,7 +129,7 @@ def main(argv=None):
     records = []
     for n in args.resolutions:
         ov = [f"scene.H_over_dx={n:g}", f"scene.t_end={t_end}", f"device={args.device}", f"dtype={args.dtype}",
-              "output.trajectory=true", "output.plots=true"] + list(args.extra)
+              "output.trajectory=true", "output.plots=true", "run.overwrite=true"] + list(args.extra)
         res = run(compose(ov), Path(args.outdir) / f"H{n:g}", progress=sys.stderr.isatty())
         rec = {"H_over_dx": n, "particles": res.particles, "fluid_particles": res.fluid_particles,
                "steps": res.steps, "wall_s": res.wall_s, "device": dev_name, **evaluate(res.diagnostics)}

@@ -79,7 +79,7 @@ def main(argv=None):
     records, series = [], {}
     for n in args.resolutions:
         ov = ["scene=dam_break_3d", f"scene.resolution={n}", f"scene.t_end={args.t_end}", f"device={args.device}",
-              f"dtype={args.dtype}", "output.trajectory=false", "output.plots=false"] + list(args.extra)
+              f"dtype={args.dtype}", "output.trajectory=false", "output.plots=false", "run.overwrite=true"] + list(args.extra)
         res = run(compose(ov), Path(args.outdir) / f"res{n}", progress=sys.stderr.isatty())
         d = res.diagnostics
         ts = np.asarray(d["time"]) * tscale

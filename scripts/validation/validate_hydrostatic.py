@@ -99,7 +99,8 @@ def main(argv=None):
             print(f"{out}: no finished run with these settings to reuse; running it", file=sys.stderr, flush=True)
         if d is None:
             ov = ["scene=hydrostatic", f"scene.resolution={res}", f"scene.t_star_end={args.t_star_end}",
-                  f"device={args.device}", f"dtype={args.dtype}", "output.trajectory=false", "output.plots=false"]
+                  f"device={args.device}", f"dtype={args.dtype}", "output.trajectory=false", "output.plots=false",
+                  "run.overwrite=true"]
             r = run(compose(ov + list(args.extra)), out, progress=sys.stderr.isatty())
             wall, d = r.wall_s, r.diagnostics
         else:
