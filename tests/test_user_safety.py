@@ -121,6 +121,7 @@ def test_new_run_into_finished_folder_needs_overwrite(finished, monkeypatch, cap
 
     assert read_table(finished / "diagnostics.csv")["time"][-1] == pytest.approx(0.01)
 
+
 def test_python_run_into_finished_folder_needs_overwrite(finished):
     from torchsph.app import compose, run
     from torchsph.errors import ConfigError
@@ -131,7 +132,6 @@ def test_python_run_into_finished_folder_needs_overwrite(finished):
     assert snapshot(finished) == before  # nothing of the finished run touched
     res = run(compose(SMALL + ["run.overwrite=true"]), finished)
     assert res.steps > 0 and not (finished / "checkpoint.pt").exists()
-
 
 
 # -- 3. keys outside the schema, with or without + -------------------------------------------------
