@@ -199,6 +199,10 @@ def test_generate_killed_and_resumed_then_merged_and_checked(tmp_path):
         np.testing.assert_allclose(g["time"][()], 0.004 * np.arange(4), rtol=0, atol=1e-15)
         walls = g["particle_type"][()] == 1
         assert walls.any() and (g["particle_type"][()] == 0).any()
+        assert "velocity" not in g and "pressure" not in g  # position alone unless dataset.fields names more
+    with h5py.File(root / "work" / "traj_00000.h5") as f:  # the moments the merge used, of the stored positions
+        np.testing.assert_allclose(f["moments"][()], stats.moments(f["position"][()], f["particle_type"][()]),
+                                   rtol=1e-12, atol=1e-18)
     # the merge again: nothing rewritten (same sources)
     m0 = (root / "metadata.json").stat().st_mtime_ns
     from torchsph.dataset.merge import merge
@@ -227,6 +231,17 @@ def test_generate_killed_and_resumed_then_merged_and_checked(tmp_path):
         f["00000"]["position"][1, 0, 0] = 0.0
     with pytest.raises(Exception, match="vel_std"):
         check_dataset(root)
+
+
+def test_fields_beside_position_are_written_when_named(tmp_path):
+    cfg = compose(TINY + [f"output.dir={tmp_path / 'out'}", "dataset.fields=[pressure,velocity]"])
+    root = pipeline.generate(cfg)
+    with h5py.File(root / "test.h5") as f:
+        g = f["00000"]
+        assert {"position", "velocity", "pressure"} <= set(g) and "density" not in g
+        assert g["velocity"].shape == g["position"].shape and g["pressure"].shape == g["position"].shape[:2]
+        assert np.isfinite(g["pressure"][()]).all() and np.abs(g["velocity"][()]).max() > 0
+    assert check_main([str(root), "--no-png"]) == 0
 
 
 def test_a_whole_system_stop_runs_its_members_alone_and_a_stop_alone_replaces_the_seed(tmp_path, monkeypatch):
@@ -319,6 +334,8 @@ def test_a_member_that_fails_is_frozen_and_its_batch_mate_goes_on_bit_identical(
     ("+dataset.params.nonsense={dist:uniform,low:0,high:1}", "no field"),
     ("+dataset.params.alpha={dist:uniform,low:0.01}", "finite 'high'"),
     ("+dataset.params.alpha={dist:uniform,lo:0.01,high:0.02}", "unknown field"),
+    ("dataset.fields=[speed]", "distinct names"),
+    ("dataset.fields=[velocity,velocity]", "distinct names"),
 ])
 def test_bad_dataset_configs_fail_before_anything_is_written(tmp_path, override, match):
     cfg = compose(TINY + [override, f"output.dir={tmp_path / 'out'}"])

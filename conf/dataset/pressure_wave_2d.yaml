@@ -18,6 +18,7 @@ dataset:
   num_frames: 51
   frame_dt: 2.0e-6
   batch_size: 1
+  fields: [velocity, density, pressure]   # a dataset of the fields, not only of the positions
   params:
     peak_pressure: {dist: uniform, low: 5.0e6, high: 3.0e7}   # Pa
     sigma: {dist: uniform, low: 0.003, high: 0.008}            # m

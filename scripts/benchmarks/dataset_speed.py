@@ -36,7 +36,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))  # the checkout's torchsph
+REPO = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
+sys.path.insert(0, REPO)  # the checkout's torchsph
 
 T_TRAJECTORY = 4.0  # s: 401 frames 0.01 s apart
 PROFILE = False  # --profile: a kernel table of each case
@@ -148,26 +149,73 @@ def time_joblib(overrides: list[str], jobs: int, steps: int, warmup: int) -> dic
             "compiled": recs[0]["compiled"], "cuda_graphs": False, "max_memory_MiB": None}
 
 
+PHASES = {  # the generator's log lines (torchsph.dataset.pipeline.log) -> record keys (s)
+    "stepping_s": r"steps in ([0-9.]+) s \(",
+    "write_s": r"work file\(s\) written in ([0-9.]+) s",
+    "batch_s": r"written in [0-9.]+ s, ([0-9.]+) s in all",
+    "job_s": r"this job: \d+ trajectories in ([0-9.]+) s",
+    "merge_s": r"merge: ([0-9.]+) s",
+}
+
+
+def phases(log: str) -> dict:
+    """Seconds per phase from a dataset job's log (summed over batches where there are several)."""
+    import re
+
+    out = {}
+    for key, pat in PHASES.items():
+        vals = [float(v) for v in re.findall(pat, log)]
+        if vals:
+            out[key] = round(sum(vals), 3)
+    return out
+
+
 def time_full(overrides: list[str], out: Path, batch) -> dict:
-    from torchsph.dataset import generate
+    """The recipe's whole dataset as a user makes it: ``python -m torchsph.dataset ...`` then
+    ``python -m torchsph.dataset.check DIR``, each a fresh process, into a fresh folder (a rerun
+    must not resume); wall_s is from the first command's start to the check's end."""
+    import subprocess
 
-    out = out / datetime.datetime.now().strftime("%Y%m%d_%H%M%S")  # a fresh folder: a rerun must not resume
-    from torchsph.dataset.check import check_dataset
-
-    cfg = compose(overrides + [f"output.dir={out}", f"dataset.batch_size={batch}"])
+    out = out / datetime.datetime.now().strftime("%Y%m%d_%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([REPO, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+    gen_cmd = [sys.executable, "-m", "torchsph.dataset", *overrides, f"output.dir={out}",
+               f"dataset.batch_size={batch}", f"hydra.run.dir={out / 'hydra'}"]
     t0 = time.perf_counter()
-    root = generate(cfg)
+    g = subprocess.run(gen_cmd, env=env, capture_output=True, text=True)
     gen = time.perf_counter() - t0
-    checked = check_dataset(root)  # from the command to a checked dataset
-    wall = time.perf_counter() - t0
+    (out / "generate.log").write_text(g.stdout + g.stderr)
+    if g.returncode != 0:
+        raise RuntimeError(f"the dataset command failed ({g.returncode}): {(g.stderr.strip().splitlines() or [''])[-1]}")
+    roots = [p for p in out.iterdir() if p.is_dir() and (p / "metadata.json").exists()]
+    if len(roots) != 1:
+        raise RuntimeError(f"expected one finished dataset folder in {out}, found {len(roots)}")
+    root = roots[0]
+    t1 = time.perf_counter()
+    c = subprocess.run([sys.executable, "-m", "torchsph.dataset.check", str(root)], env=env, capture_output=True,
+                       text=True)
+    wall, check_s = time.perf_counter() - t0, time.perf_counter() - t1
+    (out / "check.log").write_text(c.stdout + c.stderr)
+    if c.returncode != 0:
+        raise RuntimeError(f"the check failed ({c.returncode}): {(c.stdout + c.stderr).strip().splitlines()[-1]}")
     meta = json.loads((root / "metadata.json").read_text())
     n_traj = meta["num_trajs_train"] + meta["num_trajs_valid"] + meta["num_trajs_test"]
+    retired = 0
+    import h5py
+
+    for split in ("train", "valid", "test"):
+        if (root / f"{split}.h5").exists():
+            with h5py.File(root / f"{split}.h5") as f:
+                retired += sum(int((f[k]["retired_frame"][()] >= 0).sum()) for k in f if "retired_frame" in f[k])
     return {"members": n_traj, "particles": meta["num_particles_max"], "wall_s": wall, "generate_s": gen,
-            "retired_particles": checked["retired"], "replaced_fraction": checked["replaced_fraction"],
+            "check_s": check_s, **phases(g.stdout + g.stderr),
+            "retired_particles": retired, "replaced_fraction": len(meta["replaced_seeds"]) / max(
+                n_traj + len(meta["replaced_seeds"]), 1),
             "recipe": meta["recipe"], "num_frames": meta["sequence_length_train"],
             "trajectories_per_hour": 3600.0 * n_traj / wall, "steps_total": meta["provenance"]["steps_total"],
             "batch_sizes": meta["provenance"]["batch_sizes"], "dataset": str(root),
-            "replaced_seeds": len(meta["replaced_seeds"])}
+            "fields": ["position"] + list(meta["provenance"]["config"]["dataset"].get("fields") or []),
+            "replaced_seeds": len(meta["replaced_seeds"]), "command": " ".join(gen_cmd[1:])}
 
 
 def write(out: Path, records: list[dict], header: dict) -> None:
@@ -191,6 +239,10 @@ def write(out: Path, records: list[dict], header: dict) -> None:
                          f"{r['replaced_seeds']} seeds replaced, {r.get('retired_particles', '?')} particles retired) "
                          f"| {r['members']} | {r['particles']:,} each | {r['steps_total']:,} (all) | | | | "
                          f"{r['trajectories_per_hour']:.3g} (wall {r['wall_s']:.0f} s to a checked dataset) | |")
+            split = ", ".join(f"{k[:-2]} {r[k]:.1f} s" for k in ("stepping_s", "write_s", "batch_s", "job_s", "merge_s",
+                                                                  "check_s") if k in r)
+            if split:
+                lines.append(f"| &nbsp; phases of {r['case']} | | | | | | | {split} | |")
             continue
         ratio = f"{r['trajectories_per_hour'] / solo['trajectories_per_hour']:.2f}x" if solo else ""
         lines.append(f"| {r['case']} | {r['members']} | {r['particles']:,} | {r['steps']} | {r['s_per_step']:.3g} | "

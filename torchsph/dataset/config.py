@@ -79,7 +79,8 @@ class DatasetConfig:
     shard: int = 0  # this job's share of the slots: those with index % num_shards == shard
     num_shards: int = 1  # (a Hydra multirun sweeps dataset.shard=0,...,num_shards-1)
     merge: bool = True  # write the splits when every slot is done
-    compression: int = 1  # gzip level of the merged files (1: fastest; 100 x 5,570 x 401 frames is ~5 GB raw)
+    compression: int = 1  # gzip level of the work and split files (1: fastest)
+    fields: List[str] = field(default_factory=list)  # per-frame fields written beside position: velocity, density, pressure
 
 
 @dataclass

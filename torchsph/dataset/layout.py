@@ -11,9 +11,9 @@ A split file holds one group per trajectory, ``00000``, ``00001``, ... (in the s
 
     position       (T, N, dim)  float32, gzip    m
     particle_type  (N,)         int32            FLUID 0, SOLID_WALL 1 (LagrangeBench numbering)
-    velocity       (T, N, dim)  float32, gzip    m/s (the solver's, not a difference of positions)
-    density        (T, N)       float32, gzip    kg/m^3
-    pressure       (T, N)       float32, gzip    Pa
+    velocity       (T, N, dim)  float32, gzip    m/s (the solver's, not a difference of positions)  \ only those
+    density        (T, N)       float32, gzip    kg/m^3                                              | named in
+    pressure       (T, N)       float32, gzip    Pa                                                  / dataset.fields
     time           (T,)         float64          s, t_k = k frame_dt exactly
     max_speed      (T,)         float64          m/s, the largest fluid speed of the frame (a member's
                                                  own diagnostic, also when it ran in a batch)
@@ -24,10 +24,17 @@ A split file holds one group per trajectory, ``00000``, ``00001``, ... (in the s
                                                  know it (LagrangeBench's) see N valid particles
     attributes: seed, slot, params (JSON of the drawn parameters), steps, wall_s
 
-A work file holds the same datasets uncompressed, and attributes slot, split, index, seed, params,
+A work file holds the same datasets, compressed the same way (one chunk per frame, so that the
+merge copies the chunks as they are), ``moments`` (4, dim) float64 (the trajectory's
+normalisation moments, torchsph.dataset.stats.moments of its stored positions, so that the merge
+needs not read the positions again), and attributes slot, split, index, seed, params,
 replaced_seeds, steps, wall_s, batch_size, device, config_hash. Every file is written under a
 temporary name (``*.tmp-<host>-<pid>``) and renamed when complete, so a killed job leaves no partial
 file under a final name; temporary files are ignored and removed by the next run.
+
+Position alone is the LagrangeBench layout, and the default (100 x 401 frames x 5,570 particles of
+``dam_break_2d`` are 1.8 GB of float32 positions); ``dataset.fields=[velocity,density,pressure]``
+adds the solver's own fields (3 times the volume, and the time to compress and write it).
 """
 from __future__ import annotations
 
@@ -44,6 +51,7 @@ SPLIT_FILES = {"train": "train.h5", "valid": "valid.h5", "test": "test.h5"}
 DATASET_JSON = "dataset.json"
 METADATA = "metadata.json"
 FIELDS = ("position", "velocity", "density", "pressure")
+OPTIONAL_FIELDS = FIELDS[1:]  # dataset.fields chooses among these; position is always written
 
 
 def folder_name(dim: int, case: str, n: int, num_frames: int, recipe: str) -> str:
@@ -104,21 +112,23 @@ class TrajectoryWriter:
     """Writes one trajectory frame by frame into a temporary file; ``commit`` renames it."""
 
     def __init__(self, path: Path, num_frames: int, particle_type: np.ndarray, dim: int, attrs: dict,
-                 compression: int | None = None, pool=None):
+                 compression: int | None = None, pool=None, fields=OPTIONAL_FIELDS):
         """``compression``: gzip level of the fields (with shuffle, one chunk per frame, the split
         files' layout, so that the merge copies the chunks as they are); None: uncompressed.
-        ``pool``: a thread pool that compresses the chunks of ``write_frames``."""
+        ``pool``: a thread pool that compresses the chunks of ``write_frames``. ``fields``: the
+        per-frame fields written beside position (among OPTIONAL_FIELDS)."""
         self.path = Path(path)
         self.tmp = tmp_name(self.path)
         self.f = h5py.File(self.tmp, "w")
         n = int(particle_type.shape[0])
         self.fluid = np.asarray(particle_type) == 0
         self.compression, self.pool = compression, pool
+        self.names = ("position",) + tuple(f for f in OPTIONAL_FIELDS if f in set(fields))
         self.f.create_dataset("particle_type", data=particle_type.astype(np.int32))
         filters = {} if compression is None else {"compression": "gzip", "compression_opts": int(compression),
                                                    "shuffle": True}
         self.d = {}
-        for name in FIELDS:
+        for name in self.names:
             shape = (num_frames, n, dim) if name in ("position", "velocity") else (num_frames, n)
             self.d[name] = self.f.create_dataset(name, shape, dtype=np.float32,
                                                  chunks=(1,) + shape[1:] if filters else None, **filters)
@@ -129,10 +139,9 @@ class TrajectoryWriter:
         self.frames = 0
 
     def frame(self, k: int, t: float, pos, vel, rho, p) -> None:
-        self.d["position"][k] = pos
-        self.d["velocity"][k] = vel
-        self.d["density"][k] = rho
-        self.d["pressure"][k] = p
+        for name, a in zip(FIELDS, (pos, vel, rho, p)):
+            if name in self.d:
+                self.d[name][k] = a
         self.time[k] = t
         self.max_speed[k] = float(np.sqrt((np.asarray(vel, np.float64) ** 2).sum(-1)[self.fluid].max()))
         self.frames = k + 1
@@ -141,6 +150,8 @@ class TrajectoryWriter:
         """Every frame at once: times (T,), pos and vel (T, n, dim), rho and p (T, n)."""
         T = len(times)
         for name, a in zip(FIELDS, (pos, vel, rho, p)):
+            if name not in self.d:
+                continue
             a = np.asarray(a, np.float32)
             if self.compression is not None and self.pool is not None:
                 _write_chunks(self.d[name], a, self.compression, self.pool)
@@ -151,15 +162,24 @@ class TrajectoryWriter:
         self.max_speed[:T] = speed.max(1) if speed.size else 0.0
         self.frames = T
 
-    def commit(self, retired_frame=None, **attrs) -> Path:
+    def commit(self, retired_frame=None, moments=None, publish: bool = True, **attrs) -> Path:
+        """Close the file (``retired_frame`` (N,), ``moments`` (4, dim) and ``attrs`` added), and
+        with ``publish`` make it durable under its final name; ``publish=False`` leaves that to
+        ``publish()`` (so that a batch's files are synced in parallel)."""
         n = self.d["position"].shape[1]
         rf = np.full(n, -1, np.int32) if retired_frame is None else np.asarray(retired_frame, np.int32)
         self.f.create_dataset("retired_frame", data=rf)
+        if moments is not None:
+            self.f.create_dataset("moments", data=np.asarray(moments, np.float64))
         self.f.attrs["retired"] = int((rf >= 0).sum())
         for k, v in attrs.items():
             self.f.attrs[k] = v
         self.f.attrs["num_frames"] = self.frames
         self.f.close()
+        return self.publish() if publish else self.tmp
+
+    def publish(self) -> Path:
+        """fsync the closed temporary file and rename it to its final name."""
         with open(self.tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(self.tmp, self.path)
@@ -176,6 +196,12 @@ class TrajectoryWriter:
 def read_attrs(path: Path) -> dict:
     with h5py.File(path, "r") as f:
         return {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
+
+
+def read_moments(path: Path) -> np.ndarray | None:
+    """The ``moments`` (4, dim) a work file was written with, or None (a file without them)."""
+    with h5py.File(path, "r") as f:
+        return f["moments"][()] if "moments" in f else None
 
 
 def read_positions(path: Path, group: str | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -237,7 +263,8 @@ def write_split(path: Path, sources: list[Path], compression: int = 1, workers: 
                 g = out.create_group(f"{i:05d}")
                 with h5py.File(src, "r") as f:
                     for name in FIELDS:
-                        _write_chunked(g, name, f[name], compression, pool)
+                        if name in f:
+                            _write_chunked(g, name, f[name], compression, pool)
                     g.create_dataset("particle_type", data=f["particle_type"][()].astype(np.int32))
                     for name in ("time", "max_speed", "retired_frame"):
                         if name in f:

@@ -27,7 +27,7 @@ import torch
 from .. import __version__
 from ..io import git_commit
 from . import layout
-from .stats import default_workers, statistics
+from .stats import combine, default_workers, statistics
 
 
 def _digest(files: list[Path], config_hash: str) -> str:
@@ -64,8 +64,12 @@ def merge(root: Path, force: bool = False) -> Path | None:
                                                        zip(layout.SPLIT_FILES.values(), sizes.values()) if n):
             return root
     attrs = [layout.read_attrs(p) for p in all_files]
-    st = statistics(all_files, bounds=info["bounds"], periodic=info["periodic_boundary_conditions"],
-                    reopen=layout.read_positions, workers=default_workers())
+    stored = [layout.read_moments(p) for p in all_files]
+    if all(m is not None for m in stored):  # written beside the positions by the work files' writer
+        st = combine(stored)
+    else:
+        st = statistics(all_files, bounds=info["bounds"], periodic=info["periodic_boundary_conditions"],
+                        reopen=layout.read_positions, workers=default_workers())
     cfg = info["config"]
     frame_dt = float(info["frame_dt"])
     T = int(info["num_frames"])

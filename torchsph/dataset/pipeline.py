@@ -48,6 +48,7 @@ from .batch import auto_batch_size, batch_key, combine, groups
 from .config import config_hash, corners, seed_of, slots
 from .generate import Member, SolverCache, make_member, simulate
 from .merge import merge
+from .stats import moments
 from .validate import validate_dataset
 
 
@@ -163,7 +164,7 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
     returns [(member, reason)] of the members that failed (frozen; their work files dropped)."""
     t_batch = time.perf_counter()
     ds = cfg.dataset
-    h = cfg.solver.h_over_dx * members[0].scene.dx
+    h = members[0].scene.h
     scene, lay = combine([m.scene for m in members], h)
     B = len(members)
     pool = _compression_pool()
@@ -178,7 +179,8 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
                  "config_hash": plan.hash,
                  "replaced_seeds": json.dumps([f["seed"] for f in failed_seeds(plan.root, m.slot)])}
         writers.append(layout.TrajectoryWriter(layout.work_path(plan.root, m.slot), ds.num_frames, ptype,
-                                               m.scene.dim, attrs, compression=ds.compression, pool=pool))
+                                               m.scene.dim, attrs, compression=ds.compression, pool=pool,
+                                               fields=list(ds.fields or [])))
     ptype0 = scene.state.ptype.numpy()
     grp = groups(lay, ptype0, cfg.device, getattr(torch, cfg.dtype))
     member_of = np.concatenate([np.full(c, k) for k, c in enumerate(lay.counts)])
@@ -218,6 +220,8 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
                        groups=grp, cache=cache, groups_key=(tuple(lay.counts), tuple(map(tuple, np.array(
                            [np.concatenate(b) for b in lay.boxes]).round(9)))))
         t_commit = time.perf_counter()
+        bounds_, periodic = plan.info["bounds"], plan.info["periodic_boundary_conditions"]
+        done = []
         for j, (m, w) in enumerate(zip(members, writers)):
             if not live[j]:
                 continue
@@ -225,10 +229,15 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
             times, pos, vel, rho, p = frames.member(sl)
             if exits is not None:
                 exits.apply(pos, vel, sl)
-            pos = (pos - lay.offsets[j] + m.shift).astype(np.float32)
-            w.write_frames(times, pos[:, keep], vel[:, keep], rho[:, keep], p[:, keep])
+            pos = np.ascontiguousarray((pos - lay.offsets[j] + m.shift).astype(np.float32)[:, keep])
+            ptype_j = m.scene.state.ptype.numpy()[keep]
+            mom = pool.submit(moments, pos, ptype_j, bounds_, periodic)  # of the stored float32 positions
+            w.write_frames(times, pos, vel[:, keep], rho[:, keep], p[:, keep])
             rf = exits.frame[sl][keep] if exits is not None else np.full(m.n_written, -1)
-            w.commit(steps=res.steps, wall_s=res.wall_s, particles_simulated=res.particles, retired_frame=rf)
+            w.commit(steps=res.steps, wall_s=res.wall_s, particles_simulated=res.particles, retired_frame=rf,
+                     moments=mom.result(), publish=False)
+            done.append(w)
+        list(pool.map(lambda w: w.publish(), done))  # fsync in parallel, then the final names
     except BaseException:
         for j, w in enumerate(writers):
             if live[j]:

@@ -67,7 +67,15 @@ def statistics(trajectories: Iterable, bounds=None, periodic=None, reopen=None, 
             mom = list(ex.map(_moments_of, [(reopen, it, bounds, periodic) for it in items]))
     else:
         mom = [moments(*load(it), bounds=bounds, periodic=periodic) for it in items]
-    mom = np.array(mom)  # (M, 4, d)
+    return combine(mom)
+
+
+def combine(moments_list) -> dict[str, list[float]]:
+    """vel_mean, vel_std, acc_mean, acc_std from the per-trajectory ``moments`` (M of them, (4, d)
+    each), as ``statistics`` computes them."""
+    mom = np.asarray(moments_list, dtype=np.float64)  # (M, 4, d)
+    if mom.ndim != 3 or mom.shape[1] != 4 or mom.shape[0] == 0:
+        raise ValueError(f"moments must be (M >= 1, 4, d), got shape {mom.shape}")
     vel_mean, acc_mean = mom[:, 0].mean(0), mom[:, 2].mean(0)
     vel_std = np.sqrt((mom[:, 1] + (mom[:, 0] - vel_mean) ** 2).mean(0))
     acc_std = np.sqrt((mom[:, 3] + (mom[:, 2] - acc_mean) ** 2).mean(0))

@@ -10,6 +10,7 @@ from omegaconf import OmegaConf
 from ..config import ConfigError
 from ..configure import validate
 from .config import MAX_FRAMES, STATE_PARAMS, check_distribution, corners, distributions, split_sizes
+from .layout import OPTIONAL_FIELDS
 from .generate import scene_config_for
 
 
@@ -43,6 +44,11 @@ def validate_dataset(cfg) -> None:
         if abs(ratio - round(ratio)) > 1e-6 * ratio:
             raise ConfigError(f"dataset.frame_dt={ds.frame_dt:g} s is not a whole number of solver.dt={cfg.solver.dt:g} s "
                               f"steps: frames could not be equally spaced")
+    extra = list(ds.fields) if ds.fields is not None else []
+    bad = [f for f in extra if f not in OPTIONAL_FIELDS]
+    if bad or len(set(extra)) != len(extra):
+        raise ConfigError(f"dataset.fields={extra} must list distinct names among {list(OPTIONAL_FIELDS)} "
+                          "(position is always written), e.g. dataset.fields=[velocity,pressure]")
     if not isinstance(ds.noise_modes, int) or ds.noise_modes < 1:
         raise ConfigError(f"dataset.noise_modes must be an integer >= 1, got {ds.noise_modes}")
     if ds.wall_layers_kept is not None and ds.wall_layers_kept < 1:
