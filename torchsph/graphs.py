@@ -34,24 +34,32 @@ from .neighbors import NeighborList
 from .state import Carry, ParticleState
 
 
-def cuda_graph_capture(ex: "GraphExecutor", body, warmup: int = 2):
-    """Record ``body`` as a CUDA graph (after ``warmup`` calls on a side stream); the buffers are
-    restored to their values before the warm-up, so that the capture changes nothing."""
-    saved = [b.clone() for b in ex.buffers()]
+def record_graph(owner, body, state, warmup: int = 2, capture_error_mode: str = "global"):
+    """Record ``body`` as a CUDA graph in ``owner.pool`` (made on first use), after ``warmup`` calls
+    on a side stream (lazy initialisation, allocator warm-up); the tensors ``state`` are put back
+    to their values before the warm-up, so that recording changes nothing."""
+    state = list(state)
+    saved = [t.clone() for t in state]
     side = torch.cuda.Stream()
     side.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(side):
         for _ in range(warmup):
             body()
     torch.cuda.current_stream().wait_stream(side)
-    if ex.pool is None:
-        ex.pool = torch.cuda.graph_pool_handle()
+    with torch.no_grad():
+        for t, v in zip(state, saved):
+            t.copy_(v)
+    if owner.pool is None:
+        owner.pool = torch.cuda.graph_pool_handle()
     g = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(g, pool=ex.pool):
+    with torch.cuda.graph(g, pool=owner.pool, capture_error_mode=capture_error_mode):
         body()
-    for b, v in zip(ex.buffers(), saved):
-        b.copy_(v)
     return g
+
+
+def cuda_graph_capture(ex: "GraphExecutor", body, warmup: int = 2):
+    """Record ``body`` as a CUDA graph over the executor's buffers (``record_graph``)."""
+    return record_graph(ex, body, ex.buffers(), warmup)
 
 
 class DirectReplay:

@@ -31,6 +31,7 @@ class TrainConfig:
     pushforward_kinematic: str = "model"  # walls in unrolls: integrated with the model's output (LagrangeBench) or the truth
     num_workers: int = 2  # data-loader processes
     windows_on_device: bool = False  # hold the whole train split on the training device and slice batches there (no workers)
+    cuda_graph: bool = False  # record the whole step (forward, backward, AdamW) as CUDA graphs and replay them (torchsph.surrogate.capture)
     seed: int = 0
 
 
@@ -41,6 +42,7 @@ class OptimConfig:
     lr_decay_rate: float = 0.1  # factor per lr_decay_steps
     lr_decay_steps: float = 1e5
     weight_decay: float = 1e-8
+    fused: str = "auto"  # AdamW's fused kernel: auto (on for CUDA) | true | false (torch's default: for-each on CUDA)
 
 
 @dataclass
@@ -173,6 +175,13 @@ def validate_train(cfg) -> None:
         raise ConfigError("optim: lr and lr_final must be > 0, lr_decay_rate in (0, 1], lr_decay_steps > 0")
     if tr.precision not in ("32-true", "32", "bf16-mixed"):
         raise ConfigError(f"trainer.precision={tr.precision!r}; choose 32-true or bf16-mixed")
+    if str(o.fused).lower() not in ("auto", "true", "false"):
+        raise ConfigError(f"optim.fused={o.fused!r}; choose auto, true or false")
+    if t.cuda_graph:
+        if tr.precision not in ("32-true", "32"):
+            raise ConfigError(f"train.cuda_graph records fp32 steps: set trainer.precision=32-true, not {tr.precision}")
+        if not (tr.devices == 1 or str(tr.devices) == "1"):
+            raise ConfigError(f"train.cuda_graph runs on one device, not trainer.devices={tr.devices}")
     if str(tr.compile).lower() not in ("auto", "true", "false"):
         raise ConfigError(f"trainer.compile={tr.compile!r}; choose auto, true or false")
     if cfg.graph.backend not in ("auto", "torch", "cpp", "cuda"):

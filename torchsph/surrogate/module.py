@@ -24,6 +24,11 @@ queued and before the optimiser step (``optimizer_step``), so the host does not 
 forward before it launches the backward; the loss is logged as a detached device tensor, which
 Lightning converts only every ``log_every_n_steps``: no other host synchronisation in a step.
 
+With ``train.cuda_graph`` the whole step (2-3, backward and the AdamW step) is replayed from CUDA
+graphs inside ``training_step`` (torchsph.surrogate.capture.GraphedTrainStep: the same operations,
+noise drawn as here; on an overflow the step is undone and redone), and Lightning's backward,
+zero-grad and optimiser calls do nothing. AdamW is fused on CUDA (``optim.fused``).
+
 Stages carry ``torch.profiler.record_function`` labels (``surrogate/...``: noise, pushforward,
 forward, loss, backward, overflow_check, optimizer here, graph in torchsph.surrogate.graph,
 data_handoff in the data module; ``profiling.stage_labels`` adds encoder, processor and decoder inside
@@ -38,6 +43,7 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 
+from ..config import ConfigError
 from .data import kinematic_mask, load_info
 from .features import (Normalization, domain_of, integrate, num_node_features, random_walk_noise,
                        target_acceleration)
@@ -74,6 +80,21 @@ def default_noise_std(metadata: dict) -> float:
     return NOISE_TO_ACC_STD * float(np.mean(acc_std))
 
 
+def adamw(params, optim: dict, device, capturable: bool = False) -> torch.optim.AdamW:
+    """AdamW with the ``optim`` config's lr and weight decay. ``optim["fused"]``: "auto" (default)
+    takes the fused kernel (one launch for every parameter) on CUDA and torch's default elsewhere
+    (for-each on CUDA, a loop on the CPU), "true" / "false" force it on / off. ``capturable``
+    keeps the step count and the update on the device, as a CUDA graph needs."""
+    choice = str(optim.get("fused", "auto")).lower()
+    if choice not in ("auto", "true", "false"):
+        raise ConfigError(f"optim.fused={optim.get('fused')!r}; choose auto, true or false")
+    fused = torch.device(device).type == "cuda" if choice == "auto" else choice == "true"
+    kw = {"fused": True} if fused else {}
+    if capturable:
+        kw["capturable"] = True
+    return torch.optim.AdamW(params, lr=float(optim["lr"]), weight_decay=float(optim["weight_decay"]), **kw)
+
+
 class GNSModule(pl.LightningModule):
     """GNS + training recipe for one dataset. Hyper-parameters (saved in every checkpoint):
     model, train, optim, eval, graph (dicts of the config groups), dataset (folder), fingerprint
@@ -98,6 +119,8 @@ class GNSModule(pl.LightningModule):
         self._sim: Optional[Simulator] = None
         self._val: list[torch.Tensor] = []
         self._overflow: Optional[torch.Tensor] = None  # the last training step's graph overflow flag
+        self.cuda_graph = bool(train.get("cuda_graph", False))  # whole-step CUDA graphs (torchsph.surrogate.capture)
+        self._graph_step = None  # the GraphedTrainStep, made at the first training step
 
     # -- the learned step, on the module's device ----------------------------------------------
     def simulator(self, device) -> Simulator:
@@ -126,18 +149,26 @@ class GNSModule(pl.LightningModule):
         g.manual_seed(int(self.hparams.train.get("seed", 0)) * 1_000_003 + int(step) + 1)
         return g
 
-    def loss_and_overflow(self, batch: dict, step: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """The loss of one batch at optimiser step ``step`` (see the module docstring) and the
-        graphs' overflow flag (a bool device tensor), without synchronising with the host."""
-        pos = batch["position"].float()
-        ptype = batch["particle_type"].long()
+    def unrolls(self, step: int, window_length: int) -> int:
+        """The pushforward unrolls of optimiser step ``step`` on windows of ``window_length`` frames."""
+        return min(self.unrolls_at(step), window_length - self.I - 1)
+
+    def noisy_windows(self, pos: torch.Tensor, ptype: torch.Tensor, step: int) -> torch.Tensor:
+        """The windows (B, N, L, dim) with step ``step``'s random-walk noise (module docstring, 1),
+        wrapped into the box."""
         B, N, L, dim = pos.shape
-        sim = self.simulator(pos.device)
-        u = min(self.unrolls_at(step), L - self.I - 1)
         with stage("noise"):
             noise = random_walk_noise(pos.reshape(B * N, L, dim), ptype.reshape(-1), self.I, self.noise_std,
                                       self._generator(pos.device, step)).reshape(B, N, L, dim)
-            noisy = self.domain.wrap((pos + noise).reshape(-1, dim)).reshape(B, N, L, dim)
+            return self.domain.wrap((pos + noise).reshape(-1, dim)).reshape(B, N, L, dim)
+
+    def loss_on_windows(self, pos: torch.Tensor, noisy: torch.Tensor, ptype: torch.Tensor,
+                        u: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pushforward (``u`` unrolls), forward and loss (module docstring, 2-3) on clean and noisy
+        windows (B, N, L, dim): the loss and the graphs' overflow flag, with no host synchronisation
+        and no randomness (what a CUDA graph of the step records; torchsph.surrogate.capture)."""
+        B, N, L, dim = pos.shape
+        sim = self.simulator(pos.device)
         t = self.hparams.train
         clean_start = t.get("pushforward_start", "clean") == "clean"
         walls_truth = t.get("pushforward_kinematic", "model") == "truth"
@@ -163,6 +194,14 @@ class GNSModule(pl.LightningModule):
             loss = (((acc - target) ** 2).sum(-1) * live).sum() / live.sum().clamp(min=1.0)
         return loss, overflow | g.overflow
 
+    def loss_and_overflow(self, batch: dict, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The loss of one batch at optimiser step ``step`` (see the module docstring) and the
+        graphs' overflow flag (a bool device tensor), without synchronising with the host."""
+        pos = batch["position"].float()
+        ptype = batch["particle_type"].long()
+        u = self.unrolls(step, pos.shape[2])
+        return self.loss_on_windows(pos, self.noisy_windows(pos, ptype, step), ptype, u)
+
     def grow_graph(self) -> None:
         """Double the graph's capacities (after an overflow); the step is then redone."""
         if self._sim is not None:
@@ -181,12 +220,25 @@ class GNSModule(pl.LightningModule):
 
     def training_step(self, batch, batch_idx):
         step = int(batch["step"]) if "step" in batch else int(self.global_step)
+        if self.cuda_graph:  # the whole step, optimiser included, replayed; the hooks below then do nothing
+            if self._graph_step is None:
+                from .capture import GraphedTrainStep
+
+                self._graph_step = GraphedTrainStep(self, self.optimizers(use_pl_optimizer=False))
+            loss = self._graph_step(batch, step)
+            self.log("train/loss", loss, on_step=True, batch_size=batch["position"].shape[0])
+            return loss
         loss, self._overflow = self.loss_and_overflow(batch, step)
         # a detached device tensor: Lightning reads it only when it writes the logs (no .item() per step)
         self.log("train/loss", loss.detach(), on_step=True, batch_size=batch["position"].shape[0])
         return loss
 
+    def on_train_start(self):
+        self._graph_step = None  # recorded anew on the (restored) parameters and optimiser state
+
     def backward(self, loss, *args, **kwargs):
+        if self.cuda_graph:  # done inside the recorded step
+            return
         with stage("backward"):
             super().backward(loss, *args, **kwargs)
 
@@ -196,6 +248,9 @@ class GNSModule(pl.LightningModule):
         on the same batch and step before the optimiser steps."""
         if optimizer_closure is None:  # pragma: no cover (automatic optimisation always passes one)
             return optimizer.step()
+        if self.cuda_graph:  # training_step has stepped the optimiser inside the recorded step
+            optimizer_closure()
+            return None
 
         def checked():
             for _attempt in range(5):
@@ -210,13 +265,31 @@ class GNSModule(pl.LightningModule):
         with stage("optimizer"):
             optimizer.step(closure=checked)
 
+    def optimizer_zero_grad(self, epoch, batch_idx, optimizer):
+        if not self.cuda_graph:  # a recorded step keeps its gradient buffers
+            optimizer.zero_grad(set_to_none=True)
+
     def configure_optimizers(self):
         o = self.hparams.optim
-        opt = torch.optim.AdamW(self.model.parameters(), lr=float(o["lr"]), weight_decay=float(o["weight_decay"]))
+        device = next(self.model.parameters()).device
+        opt = adamw(self.model.parameters(), o, device, capturable=self.cuda_graph and device.type == "cuda")
         lr0, floor = float(o["lr"]), float(o["lr_final"])
         rate, every = float(o["lr_decay_rate"]), float(o["lr_decay_steps"])
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: max(floor / lr0, rate ** (s / every)))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """Learning rates as floats in the checkpoint (a recorded step keeps them as device tensors),
+        so that any optimiser implementation resumes from it."""
+        for state in checkpoint.get("optimizer_states", []):
+            for group in state.get("param_groups", []):
+                for key in ("lr", "initial_lr"):
+                    if torch.is_tensor(group.get(key)):
+                        group[key] = float(group[key])
+        for state in checkpoint.get("lr_schedulers", []):
+            for key in ("base_lrs", "_last_lr"):
+                if isinstance(state.get(key), list):
+                    state[key] = [float(v) if torch.is_tensor(v) else v for v in state[key]]
 
     # -- validation rollouts -------------------------------------------------------------------
     def validation_step(self, batch, batch_idx):
@@ -240,4 +313,4 @@ class GNSModule(pl.LightningModule):
 
 
 
-__all__ = ["GNSModule", "default_noise_std", "NOISE_TO_ACC_STD"]
+__all__ = ["GNSModule", "adamw", "default_noise_std", "NOISE_TO_ACC_STD"]

@@ -220,7 +220,15 @@ def fit(cfg, callbacks=(), progress: bool | None = None):
     from .data import SPLITS, load_info, split_shape
 
     validate_train(cfg)
+    if cfg.train.cuda_graph:
+        from .capture import records
+
+        if records() and not (cfg.trainer.accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available()):
+            raise ConfigError("train.cuda_graph needs a CUDA device")
     info = load_info(cfg.dataset)  # the dataset's and the checkpoint's checks before Lightning loads
+    if cfg.train.cuda_graph and info.force_fn is not None and info.force_fn.constant is None:
+        raise ConfigError("train.cuda_graph needs a constant external force (this dataset's force_fn is "
+                          "evaluated on the host every step)")
     shapes = {s: split_shape(Path(cfg.dataset), s)[2:] for s in SPLITS}
     if len(set(shapes.values())) != 1:
         raise ConfigError(f"dataset {cfg.dataset}: splits differ in (particles, dim): {shapes}")
