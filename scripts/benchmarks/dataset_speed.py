@@ -152,7 +152,11 @@ def time_joblib(overrides: list[str], jobs: int, steps: int, warmup: int) -> dic
 PHASES = {  # the generator's log lines (torchsph.dataset.pipeline.log) -> record keys (s)
     "stepping_s": r"steps in ([0-9.]+) s \(",
     "write_s": r"work file\(s\) written in ([0-9.]+) s",
-    "batch_s": r"written in [0-9.]+ s, ([0-9.]+) s in all",
+    "batch_s": r"thread-s\), ([0-9.]+) s in all",
+    "write_copy_thread_s": r"\(copy ([0-9.]+), prepare",
+    "write_prepare_thread_s": r"prepare ([0-9.]+), write",
+    "write_compress_thread_s": r", write ([0-9.]+), close",
+    "write_close_thread_s": r"close ([0-9.]+) thread-s",
     "job_s": r"this job: \d+ trajectories in ([0-9.]+) s",
     "merge_s": r"merge: ([0-9.]+) s",
 }

@@ -10,7 +10,8 @@ read at all gives 2):
     int32 with values in {-1, 0, 1, 2, 3}; N = num_particles_max (or padded with -1 to it), T equal
     within a split and equal to the metadata's sequence length; positions finite;
   * the statistics recomputed from the positions (``torchsph.dataset.stats``) agree with the
-    metadata's vel/acc mean and std.
+    metadata's vel/acc mean and std (each trajectory read once, in parallel processes, also for
+    the finite-position check).
 It then draws ``check.png`` (``--png PATH`` to put it elsewhere, ``--no-png`` to skip): up to three
 training trajectories at four times, and histograms of the normalised velocities and accelerations.
 Exit status 0 on a valid dataset, with one summary line.
@@ -26,7 +27,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .stats import compare, default_workers, displacements, statistics
+from .stats import combine, compare, default_workers, displacements, moments
 
 REQUIRED = ("dim", "dx", "dt", "write_every", "bounds", "periodic_boundary_conditions", "default_connectivity_radius",
             "num_particles_max", "vel_mean", "vel_std", "acc_mean", "acc_std", "sequence_length_train",
@@ -49,6 +50,32 @@ def read_group(item) -> tuple[np.ndarray, np.ndarray]:
     path, g = item
     with h5py.File(path, "r") as f:
         return f[g]["position"][()], f[g]["particle_type"][()]
+
+
+def _inspect(args):
+    """(moments (4, d), or None where a position is NaN or infinite) of one trajectory."""
+    item, bounds, periodic = args
+    pos, pt = read_group(item)
+    if not np.isfinite(pos).all():
+        return None
+    return moments(pos, pt, bounds=bounds, periodic=periodic)
+
+
+def inspect_all(items: list, bounds, periodic, workers: int = 1) -> list:
+    """The moments of every trajectory, each read once (in ``workers`` processes); a trajectory
+    with a NaN or infinite position is a DatasetInvalid naming it."""
+    jobs = [(it, bounds, periodic) for it in items]
+    if workers > 1 and len(items) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(workers, len(items))) as ex:
+            out = list(ex.map(_inspect, jobs))
+    else:
+        out = [_inspect(j) for j in jobs]
+    for (path, g), mom in zip(items, out):
+        if mom is None:
+            raise DatasetInvalid(f"{path.name}/{g}: position holds NaN or infinite values")
+    return out
 
 
 def check_dataset(root: Path) -> dict:
@@ -120,8 +147,6 @@ def check_dataset(root: Path) -> dict:
                 T0 = T if T0 is None else T0
                 if T != T0:
                     raise DatasetInvalid(f"{split}.h5: trajectories differ in length ({T0} and {T} frames at {g})")
-                if not np.isfinite(pos[()]).all():
-                    raise DatasetInvalid(f"{where}: position holds NaN or infinite values")
                 if "time" in f[g]:  # torchsph's extra: frames exactly dt * write_every apart
                     gaps = np.diff(f[g]["time"][()])
                     spacing = float(meta["dt"]) * float(meta["write_every"])
@@ -139,8 +164,7 @@ def check_dataset(root: Path) -> dict:
     if "train" not in summary:
         raise DatasetInvalid("no training trajectories")
 
-    found = statistics(items, bounds=meta["bounds"], periodic=meta["periodic_boundary_conditions"],
-                       reopen=read_group, workers=default_workers())
+    found = combine(inspect_all(items, meta["bounds"], meta["periodic_boundary_conditions"], default_workers()))
     diff = compare(found, meta)
     if diff:
         raise DatasetInvalid(diff)

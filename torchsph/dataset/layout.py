@@ -153,7 +153,7 @@ class TrajectoryWriter:
             if name not in self.d:
                 continue
             a = np.asarray(a, np.float32)
-            if self.compression is not None and self.pool is not None:
+            if self.compression is not None:
                 _write_chunks(self.d[name], a, self.compression, self.pool)
             else:
                 self.d[name][:T] = a
@@ -219,12 +219,13 @@ def _shuffled(a: np.ndarray) -> bytes:
 
 def _write_chunks(ds, a: np.ndarray, compression: int, pool) -> None:
     """Frames ``a`` (T, ...) into ``ds`` (gzip with shuffle, one chunk per frame), the chunks
-    compressed by the thread pool (zlib releases the GIL) and written as they are: the same bytes
-    h5py's filters would write."""
+    compressed by the thread pool (zlib releases the GIL; None: in this thread) and written as they
+    are: the same bytes h5py's filters would write."""
     import zlib
 
     zero = (0,) * (a.ndim - 1)
-    for k, data in enumerate(pool.map(lambda f: zlib.compress(_shuffled(f), compression), a)):
+    chunks = (map if pool is None else pool.map)(lambda f: zlib.compress(_shuffled(f), compression), a)
+    for k, data in enumerate(chunks):
         ds.id.write_direct_chunk((k,) + zero, data)
 
 

@@ -221,23 +221,30 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
                            [np.concatenate(b) for b in lay.boxes]).round(9)))))
         t_commit = time.perf_counter()
         bounds_, periodic = plan.info["bounds"], plan.info["periodic_boundary_conditions"]
-        done = []
-        for j, (m, w) in enumerate(zip(members, writers)):
-            if not live[j]:
-                continue
+        spent = {"copy": 0.0, "prepare": 0.0, "write": 0.0, "close": 0.0}
+
+        def commit(j):  # one member's work file, in a thread of the pool (D2H copy, zlib and fsync release the GIL)
+            m, w = members[j], writers[j]
+            t0 = time.perf_counter()
             sl, keep = lay.slice(j), m.keep
             times, pos, vel, rho, p = frames.member(sl)
+            t1 = time.perf_counter()
             if exits is not None:
                 exits.apply(pos, vel, sl)
             pos = np.ascontiguousarray((pos - lay.offsets[j] + m.shift).astype(np.float32)[:, keep])
-            ptype_j = m.scene.state.ptype.numpy()[keep]
-            mom = pool.submit(moments, pos, ptype_j, bounds_, periodic)  # of the stored float32 positions
+            mom = moments(pos, m.scene.state.ptype.numpy()[keep], bounds_, periodic)  # of the stored float32 positions
+            t2 = time.perf_counter()
+            w.pool = None  # this thread compresses its own chunks
             w.write_frames(times, pos, vel[:, keep], rho[:, keep], p[:, keep])
+            t3 = time.perf_counter()
             rf = exits.frame[sl][keep] if exits is not None else np.full(m.n_written, -1)
             w.commit(steps=res.steps, wall_s=res.wall_s, particles_simulated=res.particles, retired_frame=rf,
-                     moments=mom.result(), publish=False)
-            done.append(w)
-        list(pool.map(lambda w: w.publish(), done))  # fsync in parallel, then the final names
+                     moments=mom)
+            return t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3
+
+        for dt_ in pool.map(commit, [j for j in range(B) if live[j]]):
+            for key, v in zip(spent, dt_):
+                spent[key] += v
     except BaseException:
         for j, w in enumerate(writers):
             if live[j]:
@@ -249,7 +256,8 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
     n_ret = exits.count if exits is not None else 0
     log(f"{label}: {B} member(s), {res.particles:,} particles, {res.steps:,} steps in {res.wall_s:.1f} s "
         f"({res.particles * res.steps / max(res.wall_s, 1e-9):.3g} particle-steps/s), "
-        f"{B - len(failed)} work file(s) written in {time.perf_counter() - t_commit:.1f} s, "
+        f"{B - len(failed)} work file(s) written in {time.perf_counter() - t_commit:.1f} s "
+        f"({', '.join(f'{k} {v:.1f}' for k, v in spent.items())} thread-s), "
         f"{time.perf_counter() - t_batch:.1f} s in all"
         + (f"; {len(failed)} failed" if failed else "") + (f"; {n_ret} particle(s) retired" if n_ret else ""))
     return failed
