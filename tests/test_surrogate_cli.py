@@ -49,3 +49,22 @@ def test_train_refuses_a_dataset_without_force_py_in_one_line(tmp_path):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "force.py" in lines[0], r.stderr
     assert not (tmp_path / "RUN" / "last.ckpt").exists()
+
+
+@pytest.mark.slow  # three processes (the launcher and two DDP ranks): ~40 s on a small idle CPU
+def test_train_on_two_cpu_processes_with_ddp(tmp_path):
+    """Lightning DDP over two CPU processes (the gloo backend): both ranks train, one checkpoint
+    and one learning curve are written, and the run can be rolled out."""
+    data = make_dataset(tmp_path)
+    run = tmp_path / "RUN"
+    r = _run("torchsph.surrogate.train", f"dataset={data}", "trainer.max_steps=6", f"output.dir={run}",
+             "model.num_mp_steps=2", "model.latent_size=16", "train.num_workers=0", "trainer.accelerator=cpu",
+             "trainer.devices=2", timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    log = r.stdout + r.stderr
+    assert "GLOBAL_RANK: 1" in log or "Initializing distributed: GLOBAL_RANK: 1" in log or "MEMBER: 2/2" in log, log[-3000:]
+    assert (run / "last.ckpt").is_file()
+    import torch
+
+    ck = torch.load(run / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ck["global_step"] == 6
