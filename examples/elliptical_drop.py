@@ -1,6 +1,6 @@
 """A wall-free free-surface scene: a 2D drop of water stretching into an ellipse (Monaghan 1994).
 
-    python -m torchsph scene=examples/elliptical_drop.py scene.R_over_dx=40 solver.h_over_dx=2
+    python -m torchsph scene=examples/elliptical_drop.py scene.R_over_dx=40
 
 A circular drop of radius R (m), no gravity, no walls, starts with the velocity field
 u = -A0 x, v = +A0 y (A0 in 1/s) and the pressure that holds it, p = rho0 A0^2 (R^2 - r^2) / 2
@@ -22,10 +22,11 @@ for a drop that deforms linearly: a = R sqrt(<x^2>_t / <x^2>_0), likewise b with
 b / b_exact - 1; ``p_centre`` and ``p_centre_exact`` (Pa), the pressure at the centre (Shepard
 average over its kernel support) and p0(t).
 
-Smoothing length: at t = 7.6 ms the particle rows are 1.94 dx apart, so at the solver's default
+Smoothing length: the scene declares h = 2 dx (``h_over_dx``, used unless solver.h_over_dx is set
+on the command line). At t = 7.6 ms the particle rows are 1.94 dx apart, so at the package's
 h = 1.3 dx (support 2.6 dx) each particle keeps one row of neighbours above and below, and the
-area error grows with resolution (-0.5 % at R/dx = 40, -2.6 % at 60); with solver.h_over_dx=2 the
-defaults hold the area within 0.1 % and b within 0.2 % at both (docs/validation.md).
+area error grows with resolution (-0.5 % at R/dx = 40, -2.6 % at 60); at h = 2 dx the defaults
+hold the area within 0.1 % and b within 0.4 % at R/dx = 20, 40 and 60 (docs/validation.md).
 """
 from __future__ import annotations
 
@@ -49,6 +50,10 @@ from torchsph.terms import ArtificialViscosity, Continuity, DensityDiffusion, Pr
 class EllipticalDropConfig:
     name: str = "elliptical_drop"
     dim: ClassVar[int] = 2
+    # h = 2 dx: the drop stretches 3.8 : 1, its particle rows 1.94 dx apart at t_end; with h = 1.3 dx
+    # (support 2.6 dx) one row above and below is left and the area error grows with resolution
+    # (-0.52 / -2.55 % at R/dx = 40 / 60); at 2 dx it is +0.09 / +0.10 % (docs/validation.md)
+    h_over_dx: ClassVar[float] = 2.0
     R_over_dx: float = 40.0  # resolution: drop radius / particle spacing
     t_end: float = 0.0076  # s (b = 1.945 R at the defaults)
     R: float = 1.0  # initial drop radius (m)

@@ -34,8 +34,9 @@ def test_exact_ellipse_keeps_its_area_and_matches_a_small_time_expansion():
 
 
 def test_coarse_drop_follows_the_exact_ellipse(tmp_path, monkeypatch, capsys):
-    """R/dx = 10 (316 particles) to t = 2 ms: semi-axis b and the area a b within 1 % of exact,
-    the centre pressure within 15 % of p0(t); the plots hook draws its picture."""
+    """R/dx = 10 (316 particles) to t = 2 ms, no solver.h_over_dx given: the scene's own h = 2 dx
+    is used and recorded; semi-axis b and the area a b within 1 % of exact, the centre pressure
+    within 15 % of p0(t); the plots hook draws its picture."""
     out = tmp_path / "out"
     code, _, err = run_cli([f"scene={SCENE}", "scene.R_over_dx=10", "scene.t_end=0.002", "scene.frame_dt=0.0005",
                             "output.progress=false", f"output.dir={out}"], monkeypatch, capsys, tmp_path)
@@ -46,3 +47,8 @@ def test_coarse_drop_follows_the_exact_ellipse(tmp_path, monkeypatch, capsys):
     assert np.abs(d["area_error"]).max() < 0.01
     assert abs(d["p_centre"][-1] / d["p_centre_exact"][-1] - 1) < 0.15
     assert (out / "elliptical_drop.png").stat().st_size > 10_000
+    assert "h_over_dx: 2.0" in (out / ".hydra" / "config.yaml").read_text()
+    import h5py
+
+    with h5py.File(out / "trajectory.h5") as f:
+        assert math.isclose(float(f.attrs["h"]), 2.0 * float(f.attrs["dx"]), rel_tol=1e-12)

@@ -157,7 +157,7 @@ def open_writers(sim: Simulation, cfg, outdir: Path, ck: dict | None) -> Outputs
         p = outdir / name
         return p if p.exists() or ck is None else src_dir / name
 
-    config_yaml = OmegaConf.to_yaml(cfg) if OmegaConf.is_config(cfg) else str(cfg)
+    config_yaml = OmegaConf.to_yaml(cfg, resolve=True) if OmegaConf.is_config(cfg) else str(cfg)
     attrs = {**provenance(config_yaml), "dx": scene.dx, "h": solver.h, "dim": scene.dim, "scene": scene.name,
              "frame_dt": frame_dt, "device": str(solver.device), "dtype": cfg.dtype,
              **{k: v for k, v in scene.meta.items() if isinstance(v, (int, float, str))}}

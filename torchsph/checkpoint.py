@@ -80,11 +80,14 @@ def restore(runner: Runner, d: dict) -> Runner:
 
 
 def identity(cfg) -> dict:
-    """The config values a resumed run must share with the run that wrote the checkpoint."""
+    """The config values a resumed run must share with the run that wrote the checkpoint (h / dx
+    as resolved: solver.h_over_dx, or the scene's own)."""
+    from .scenes import smoothing_ratio
+
     scene = OmegaConf.to_container(cfg.scene, resolve=True) if OmegaConf.is_config(cfg.scene) else dict(vars(cfg.scene))
     scene.pop("t_end", None)
     return {"scene": OmegaConf.to_yaml(OmegaConf.create(scene)), "dtype": str(cfg.dtype),
-            "kernel": str(cfg.solver.kernel), "h_over_dx": float(cfg.solver.h_over_dx)}
+            "kernel": str(cfg.solver.kernel), "h_over_dx": smoothing_ratio(cfg.scene, cfg.solver)}
 
 
 def save(path: Path, runner, cfg, frames: int, last_t: float, last_step: int, kind: str = "checkpoint") -> Path:

@@ -21,7 +21,7 @@ from .errors import ConfigError
 @dataclass
 class SolverConfig:
     kernel: str = "wendland_c2"  # cubic_spline | wendland_c2 | quintic_spline (support 3h: use h_over_dx ~ 1)
-    h_over_dx: float = 1.3  # smoothing length h = h_over_dx * dx
+    h_over_dx: Optional[float] = None  # smoothing length h = h_over_dx * dx; null: the scene's own h_over_dx if it declares one, else 1.3
     integrator: str = "tvd_rk3"  # tvd_rk3 (3 evaluations a step) | symplectic (2) | euler (1)
     cfl: float = 0.25  # dt <= cfl * h / (c + |v|)_max
     force_cfl: float = 0.25  # dt <= force_cfl * sqrt(h / |a|_max)
@@ -214,7 +214,7 @@ def validate(cfg) -> None:
     if s.cell_hash not in ("linear", "morton"):
         raise ConfigError(f"unknown cell hash {s.cell_hash!r}; choose linear or morton")
     for key in ("h_over_dx", "cfl", "force_cfl", "viscous_cfl", "neighbor_safety"):
-        if not getattr(s, key) > 0:
+        if getattr(s, key) is not None and not getattr(s, key) > 0:
             raise ConfigError(f"solver.{key} must be positive, got {getattr(s, key)}")
     if s.cfl > 1.0:
         raise ConfigError(f"solver.cfl={s.cfl} is above 1: the explicit scheme is unstable there")

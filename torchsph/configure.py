@@ -11,16 +11,20 @@ import dataclasses
 
 from .config import Config, ConfigError, OutputConfig, RunConfig, SolverConfig, conf_dir
 from .config import validate as validate_settings
-from .scenes import SCENES
+from .scenes import SCENES, scene_h_over_dx
 
 
 def register_configs() -> None:
-    """Register the schemas with Hydra's ConfigStore (scene schemas register themselves)."""
+    """Register the schemas with Hydra's ConfigStore (scene schemas register themselves) and the
+    resolvers the YAML configs name."""
     from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
 
     from .output_dir import register_resolvers
 
     register_resolvers()  # hydra.run.dir / hydra.sweep.dir in conf/config.yaml
+    # solver.h_over_dx in conf/solver/default.yaml: the scene's declared h / dx, else 1.3
+    OmegaConf.register_new_resolver("torchsph_h_over_dx", scene_h_over_dx, replace=True)
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
     cs.store(group="solver", name="base_solver", node=SolverConfig)

@@ -35,6 +35,7 @@ import torch
 from . import extensions
 from .extensions import INTERACTIONS
 from .sources import BeamDeposition
+from .spray import AmbientSpray
 from .state import Rates
 from .terms import (ArtificialViscosity, Continuity, DensityDiffusion, Gravity, InternalEnergy, PressureGradient,
                     StartupDamping, TensileCorrection)
@@ -47,7 +48,7 @@ THERMO_TERMS = ENERGY | ENERGY_AV | TENSILE | TENSILE_ENERGY  # compiled in only
 ENERGY_OUT = ENERGY | ENERGY_AV | TENSILE_ENERGY  # the flags that make de/dt
 KERNEL_IDS = {"cubic_spline": 0, "wendland_c2": 1}
 SUPPORTED = (Continuity, PressureGradient, ArtificialViscosity, DensityDiffusion, InternalEnergy, TensileCorrection,
-             Gravity, StartupDamping, BeamDeposition)
+             Gravity, StartupDamping, BeamDeposition, AmbientSpray)  # AmbientSpray: Solver.step_on_list
 _FAKE_DONE: set[str] = set()
 
 
@@ -186,6 +187,30 @@ class FusedWCSPH:
                                        "kernel does not cover (it covers AdamiWalls)")
             kw["walls"] = b
         return cls(**kw)
+
+    def support_moment(self, s, nbrs, ops):
+        """torchsph.spray.support_moment (N,) by the kernel's continuity sum: with the positions for
+        the velocities and the volumes V_j = m_j / rho_j for the masses it returns
+        drho_i = sum_j V_j F_ij (x_i - x_j).r_ij = sum_j V_j F_ij r_ij^2 = -d m_i (0 on wall rows).
+        Non-periodic boxes only (across a periodic side x_i - x_j is not the minimum image r_ij)."""
+        if any(self.periodic):
+            raise ValueError("FusedWCSPH.support_moment needs a box without periodic sides")
+        d = s.pos.shape[1]
+        with extensions.profile_label("torchsph.interactions.fused"):
+            drho, _, _ = ops.wcsph_rates(s.pos, s.pos, s.rho, s.p, s.cs, s.m / s.rho, s.ptype, nbrs.idx,
+                                         list(self.box), list(self.periodic), self.kernel, self.h, CONTINUITY, 0.0,
+                                         0.0, 0.01, 0.0, 0.0, 0.0, [0.0] * d, 0.0, 4, 1.0, self.threads_per_row)
+        return drho * (-1.0 / d)
+
+    def viscosity(self, s, nbrs, ops, alpha: float, cs) -> torch.Tensor:
+        """dv/dt (N, d) of the Monaghan viscosity alone (``alpha``, beta = 0, fluid pairs) with the
+        sound speeds ``cs`` (N,) in place of the state's (torchsph.spray's extra viscosity)."""
+        d = s.pos.shape[1]
+        with extensions.profile_label("torchsph.interactions.fused"):
+            _, dv, _ = ops.wcsph_rates(s.pos, s.vel, s.rho, s.p, cs, s.m, s.ptype, nbrs.idx, list(self.box),
+                                       list(self.periodic), self.kernel, self.h, AV, float(alpha), 0.0, 0.01, 0.0,
+                                       0.0, 0.0, [0.0] * d, 0.0, 4, 1.0, self.threads_per_row)
+        return dv
 
     def __call__(self, s, nbrs, ops, t=None):
         """(state with the wall pressure set, Rates) for state ``s`` on neighbour list ``nbrs`` at

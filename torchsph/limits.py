@@ -79,7 +79,7 @@ def physics_warnings(scene, solver_cfg) -> list[str]:
     out = []
     dim = scene.dim
     support = float(getattr(scene.kernel, "support", 2.0))
-    ratio = float(solver_cfg.h_over_dx)
+    ratio = scene.h / scene.dx  # solver.h_over_dx, or the scene's own (scenes.smoothing_ratio)
     n = lattice_neighbours(dim, support * ratio)
     if n < MIN_NEIGHBOURS.get(dim, 0):
         out.append(f"solver.h_over_dx={ratio:g} leaves {n} neighbours inside the kernel support "
@@ -98,7 +98,7 @@ def neighbour_slots(scene, solver_cfg) -> int:
     """K: neighbour-list slots per particle as the solver sizes them (safety x lattice count)."""
     skin = resolve_skin(solver_cfg, scene)
     support = float(getattr(scene.kernel, "support", 2.0))
-    n = lattice_neighbours(scene.dim, (support + skin) * float(solver_cfg.h_over_dx))
+    n = lattice_neighbours(scene.dim, (support + skin) * scene.h / scene.dx)
     if getattr(solver_cfg, "max_neighbors", None):
         return int(solver_cfg.max_neighbors)
     return int(math.ceil(float(getattr(solver_cfg, "neighbor_safety", 1.5)) * max(n, 1) / 8) * 8)
@@ -107,7 +107,7 @@ def neighbour_slots(scene, solver_cfg) -> int:
 def cell_slots(scene, solver_cfg) -> int:
     """S: particle slots per cell of the neighbour grid (cell side (2 + skin) h), with the safety."""
     side = (float(getattr(scene.kernel, "support", 2.0)) + resolve_skin(solver_cfg, scene)) \
-        * float(solver_cfg.h_over_dx)
+        * scene.h / scene.dx
     per_cell = max(side, 1.0) ** scene.dim
     return int(math.ceil(float(getattr(solver_cfg, "neighbor_safety", 1.5)) * per_cell / 4) * 4)
 

@@ -126,7 +126,7 @@ def write_hydra_record(outdir: Path, hydra_cfg, task_cfg) -> None:
     d = Path(outdir) / ".hydra"
     try:
         d.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(d / "config.yaml", OmegaConf.to_yaml(task_cfg))
+        atomic_write_text(d / "config.yaml", OmegaConf.to_yaml(task_cfg, resolve=True))  # solver.h_over_dx as used
         atomic_write_text(d / "hydra.yaml", OmegaConf.to_yaml({"hydra": hydra_cfg}))
         atomic_write_text(d / "overrides.yaml", OmegaConf.to_yaml(list(hydra_cfg.overrides.task)))
     except OSError as err:

@@ -7,7 +7,9 @@ One step (``Solver.step``), all on the device, with no host synchronisation:
   2. dt = min(cfl h / max(c + |v|), force_cfl sqrt(h / max|a|), viscous_cfl h^2 / nu), or the
      fixed ``solver.dt``, clipped so that the step ends exactly on ``t_stop``;
   3. the integrator's stages (torchsph.integrators) over the right-hand side: the scene's
-     boundary, then the sum of its terms (or the fused kernel, torchsph.fused);
+     boundary, then the sum of its terms (or the fused kernel, torchsph.fused); with AmbientSpray
+     the spray particles, marked on the step's start state, at the ambient state in every stage
+     (torchsph.spray);
   4. fluid particles past a side whose exit policy is "retire" are retired (torchsph.outflow);
      the health check of the new state (``health``) and the skin check (SKIN when a particle
      moved more than half the skin since the last rebuild): flag bits of torchsph.errors. In a
@@ -35,8 +37,9 @@ from .graphs import GraphExecutor
 from .integrators import advance, apply_eos, make_integrator
 from .neighbors import NeighborSearch
 from .outflow import Groups, failure_code, park_distance, retire
-from .state import FLUID, RETIRED, Carry, ParticleState
-from .terms import make_pairs
+from .spray import ambient_spray, support_moment_on_list
+from .state import FLUID, RETIRED, Carry, ParticleState, Rates
+from .terms import ArtificialViscosity, make_pairs
 
 
 class Solver:
@@ -58,7 +61,8 @@ class Solver:
         configure_torch(self.compiled)
         self.kernel = scene.kernel  # the scene's kernel and smoothing length (m), made once (scenes.discretise)
         self.h = scene.h
-        if solver_cfg.kernel != scene.kernel.name or abs(solver_cfg.h_over_dx * scene.dx - scene.h) > 1e-12 * scene.h:
+        ratio = solver_cfg.h_over_dx  # None: the scene's own h / dx (scenes.smoothing_ratio), nothing to compare
+        if solver_cfg.kernel != scene.kernel.name or (ratio is not None and abs(ratio * scene.dx - scene.h) > 1e-12 * scene.h):
             raise ValueError(f"scene {scene.name!r} was built for kernel {scene.kernel.name}, h = {scene.h:.6g} m; "
                              f"this solver config asks {solver_cfg.kernel}, h = {solver_cfg.h_over_dx} dx")
         self.integrate, self.stages = make_integrator(solver_cfg.integrator)
@@ -71,6 +75,7 @@ class Solver:
         self.n_fluid = int(((st.ptype == FLUID) | (st.ptype == RETIRED)).sum())
         self.retiring = scene.domain.any_retire
         self.graphs: GraphExecutor | None = None
+        self.spray = ambient_spray(scene.terms)  # torchsph.spray: reset in every stage of step_on_list
         self._make_search()
         self.use_graphs = resolve_cuda_graphs(getattr(solver_cfg, "cuda_graphs", None), self.device, self.compiled)
         # the "cuda" neighbour op has no host sync and can sit inside a graph; the torch backend
@@ -140,6 +145,22 @@ class Solver:
             r = term(s, pr, t)
             rates = r if rates is None else rates + r
         return s, rates
+
+    def support_moment(self, s: ParticleState, nbrs) -> torch.Tensor:
+        """torchsph.spray.support_moment of every particle (N,): by the fused kernel where it runs
+        (a box without periodic sides), else as a tensor expression on the list."""
+        if self.fused is not None and not self.scene.domain.any_periodic:
+            return self.fused.support_moment(s, nbrs, self._fused_ops)
+        return support_moment_on_list(s, nbrs, self.kernel, self.h, self.scene.domain)
+
+    def spray_viscosity(self, s: ParticleState, nbrs, spray: torch.Tensor) -> torch.Tensor:
+        """dv/dt (N, d) of AmbientSpray's extra viscosity: Monaghan's with alpha = AmbientSpray.alpha
+        on the fluid pairs with a particle of ``spray`` (N,) bool (AmbientSpray.sound_speed_of_pairs)."""
+        cs = self.spray.sound_speed_of_pairs(s, spray)
+        if self.fused is not None:
+            return self.fused.viscosity(s, nbrs, self._fused_ops, self.spray.alpha, cs)
+        pr = make_pairs(s.pos, nbrs, self.kernel, self.h, self.scene.domain)
+        return ArtificialViscosity(alpha=self.spray.alpha, beta=0.0)(s.replace(cs=cs), pr, None).dv_dt
 
     def advance(self, s: ParticleState, r, dt) -> ParticleState:
         """The stage update s + dt L(s) with the scene's EOS (torchsph.integrators.advance)."""
@@ -324,9 +345,23 @@ class Solver:
         last = dt_stab >= remaining
         dt = torch.minimum(dt_stab, remaining)
 
-        def rhs(st, t):
+        # spray (torchsph.spray): marked on the step's start state, at the ambient state in every stage,
+        # its extra viscosity evaluated on the start state and added to the rates of every stage
+        spray = dv_spray = None
+        if self.spray is not None:
             with profile_label("torchsph.interactions"):
-                return self.rhs_fn(st, t, nbrs)
+                spray = self.spray.marked(s, self.support_moment(s, nbrs))
+                if self.spray.alpha:
+                    dv_spray = self.spray_viscosity(self.spray.reset(s, spray, self.scene.eos), nbrs, spray)
+
+        def rhs(st, t):
+            if spray is None:
+                with profile_label("torchsph.interactions"):
+                    return self.rhs_fn(st, t, nbrs)
+            st = self.spray.reset(st, spray, self.scene.eos)
+            with profile_label("torchsph.interactions"):
+                st, r = self.rhs_fn(st, t, nbrs)
+            return st, (r if dv_spray is None else r + Rates(None, dv_spray))
 
         def update(st, r, dt_):
             with profile_label("torchsph.update"):

@@ -18,8 +18,10 @@
 #   dataset      scripts/benchmarks/dataset_speed.py --full: solo and batched step times, then the whole
 #                dam_break_2d recipe (and DS_RECIPES) from the command to a checked dataset
 #                (DS_BATCHES, DS_STEPS, DS_RECIPES; DS_ARGS: more arguments, e.g. --profile)
-#   spray        the 2D dam break to t = 4 s at H/dx = SPRAY_RES (50,100), scene.beta = SPRAY_BETA (0,1):
-#                the largest fluid speed and the retired particles (OUTDIR/runs/spray)
+#   spray        scripts/benchmarks/spray_speed.py: the 2D dam break to t = 4 s at H/dx = SPRAY_RES
+#                (100,50), the default model (spray at the ambient state) and the elastic one side by
+#                side: the largest fluid speed, where (neighbours), retired particles
+#                (OUTDIR/spray/spray_speed.json; SPRAY_ARGS: more arguments, e.g. --set scene.beta=1)
 #
 # Options (environment variables, all optional):
 #   TOTAL_S=s     no step runs past s seconds from the start (each step's timeout is cut to what is left)
@@ -40,7 +42,7 @@
 # A failed step prints the tail of its log. Exit status: the number of failed steps (0: all passed).
 set -u
 if [ $# -lt 1 ] || [ "$1" = "-h" ] || [ "$1" = "--help" ]; then
-  sed -n '2,35p' "$0" | sed 's/^# \{0,1\}//'
+  sed -n '2,37p' "$0" | sed 's/^# \{0,1\}//'
   exit 2
 fi
 OUT=$1
@@ -132,9 +134,9 @@ if __name__ == '__main__':
       --batches "${DS_BATCHES:-1,8,32,100}" --steps "${DS_STEPS:-300}" --full \
       --full-recipes "${DS_RECIPES:-dam_break_2d,dam_break_3d}" ${DS_ARGS:-} ;;
   spray)
-    step spray "${SPRAY_TMO:-$T}" python -m torchsph -m scene=dam_break "scene.H_over_dx=${SPRAY_RES:-50,100}" \
-      "scene.beta=${SPRAY_BETA:-0,1}" scene.t_end=4.0 device=cuda output.trajectory=false output.plots=false \
-      output.progress=false "hydra.sweep.dir=$OUT/runs/spray" ;;
+    SPRAY_RES=${SPRAY_RES:-100,50}
+    step spray "${SPRAY_TMO:-$T}" python scripts/benchmarks/spray_speed.py --out "$OUT/spray" --device cuda \
+      --res ${SPRAY_RES//,/ } --variants ambient_spray elastic --t-end 4.0 ${SPRAY_ARGS:-} ;;
   *)
     log "unknown step '$s' (see bash $0 --help)"; FAILED=$((FAILED + 1)) ;;
   esac

@@ -6,10 +6,12 @@ The contract of a scene (package scenes in this folder, user scenes in any modul
   ``t_end`` (s), the scene's parameters with SI defaults, a class attribute ``dim: ClassVar[int]``,
   a method ``spacing(self) -> float`` (the particle spacing dx in m, from the scene's resolution)
   and a static method ``validate(c)`` raising ``torchsph.config.ConfigError`` with one line;
+  optionally a class attribute ``h_over_dx: ClassVar[float]``, the scene's recommended smoothing
+  length h / dx, used when ``solver.h_over_dx`` is not set (``smoothing_ratio``);
 - a builder ``build(c, d: Discretisation) -> Scene``, registered with ``@register(name, cfg_cls)``.
 
 Data flow one way: config -> ``discretise`` (dx from the scene, h and kernel from ``solver.h_over_dx``
-and ``solver.kernel``, once) -> builder -> ``Scene`` (which carries ``h`` and ``kernel``) -> solver
+or the scene's ``h_over_dx``, and ``solver.kernel``, once) -> builder -> ``Scene`` (which carries ``h`` and ``kernel``) -> solver
 -> output. Diagnostics and probes close over the scene's own ``h`` and ``kernel``.
 A scene lists only the terms it needs; nothing else is computed.
 
@@ -19,6 +21,7 @@ user's scene is a module or file named on the command line (``scene=path/to/file
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib
 import importlib.util
@@ -37,13 +40,15 @@ from ..state import FLUID, SOLID_WALL, ParticleState
 
 SCENES: dict[str, tuple[type, Callable]] = {}  # name -> (config dataclass, builder)
 SCENE_MODULES: dict[str, str] = {}  # name -> the module that registered it
+DEFAULT_H_OVER_DX = 1.3  # h / dx of a scene that declares none (every package scene)
 
 
 def register(name: str, cfg_cls):
     """Decorator: register ``build`` under ``name`` with its config schema ``cfg_cls``.
 
     Checks the contract at once (TypeError): ``cfg_cls.name`` defaults to ``name``, ``dim`` is set,
-    ``spacing`` and ``validate`` exist; a name registered by another module is an error."""
+    ``spacing`` and ``validate`` exist, ``h_over_dx`` (if declared) is a positive class attribute;
+    a name registered by another module is an error."""
 
     def deco(build):
         if getattr(cfg_cls, "name", None) != name:
@@ -53,6 +58,12 @@ def register(name: str, cfg_cls):
         for method in ("spacing", "validate"):
             if not callable(getattr(cfg_cls, method, None)):
                 raise TypeError(f"scene {name!r}: {cfg_cls.__name__} needs a method {method}() (see torchsph.scenes)")
+        if dataclasses.is_dataclass(cfg_cls) and "h_over_dx" in {f.name for f in dataclasses.fields(cfg_cls)}:
+            raise TypeError(f"scene {name!r}: {cfg_cls.__name__}.h_over_dx must be a class attribute "
+                            f"(h_over_dx: ClassVar[float] = ...); the command line sets it as solver.h_over_dx")
+        ratio = getattr(cfg_cls, "h_over_dx", None)
+        if ratio is not None and not (isinstance(ratio, (int, float)) and math.isfinite(ratio) and ratio > 0):
+            raise TypeError(f"scene {name!r}: {cfg_cls.__name__}.h_over_dx must be a positive number, got {ratio!r}")
         origin = build.__module__
         if name in SCENES and SCENE_MODULES[name] != origin:
             raise TypeError(f"scene {name!r} is registered twice: by {SCENE_MODULES[name]} and by {origin}")
@@ -67,7 +78,7 @@ def register(name: str, cfg_cls):
 class Discretisation:
     """How a scene is sampled, derived once from its resolution and the solver config
     (``discretise``) and handed to its builder: particle spacing dx (m), smoothing length
-    h = solver.h_over_dx dx (m), the kernel (``torchsph.kernels``, of dimension ``dim``), and the
+    h = (h / dx) dx (m) with h / dx from ``smoothing_ratio``, the kernel (``torchsph.kernels``, of dimension ``dim``), and the
     time-step facts a scene's own terms may scale with: the acoustic CFL number and the integrator's
     right-hand-side evaluations per step (``stages``; a boundary hook runs once per stage)."""
 
@@ -83,9 +94,25 @@ class Discretisation:
         return float(self.kernel.w(torch.tensor(r, dtype=torch.float64), self.h))
 
 
+def scene_h_over_dx(name: str) -> float:
+    """The smoothing length h / dx that scene ``name`` declares (its config class's ``h_over_dx``),
+    else ``DEFAULT_H_OVER_DX`` (1.3; also for a name not registered)."""
+    ratio = getattr(SCENES[name][0], "h_over_dx", None) if name in SCENES else None
+    return float(ratio) if ratio is not None else DEFAULT_H_OVER_DX
+
+
+def smoothing_ratio(c, solver_cfg) -> float:
+    """h / dx for scene config ``c`` (a dataclass or its OmegaConf node) under ``solver_cfg``:
+    ``solver.h_over_dx`` where set, else the scene's own (``scene_h_over_dx``). The composed config
+    resolves ``solver.h_over_dx`` the same way (``${torchsph_h_over_dx:${scene.name}}`` in
+    conf/solver/default.yaml), so a run's config, ``--help`` and checkpoint identity show the value."""
+    ratio = getattr(solver_cfg, "h_over_dx", None)
+    return float(ratio) if ratio is not None else scene_h_over_dx(c.name)
+
+
 def discretise(c, solver_cfg) -> Discretisation:
     """The Discretisation of scene config ``c`` (its ``dim`` and ``spacing()``) under ``solver_cfg``
-    (``kernel``, ``h_over_dx``, ``cfl``, ``integrator``)."""
+    (``kernel``, ``h_over_dx`` via ``smoothing_ratio``, ``cfl``, ``integrator``)."""
     from ..integrators import make_integrator
     from ..kernels import make_kernel
 
@@ -93,7 +120,7 @@ def discretise(c, solver_cfg) -> Discretisation:
     if not (dx > 0 and math.isfinite(dx)):
         raise ConfigError(f"scene {c.name!r}: its resolution gives the particle spacing dx={dx} m (must be > 0)")
     dim = type(c).dim
-    h = float(solver_cfg.h_over_dx) * dx
+    h = smoothing_ratio(c, solver_cfg) * dx
     return Discretisation(dim=dim, dx=dx, h=h, kernel=make_kernel(str(solver_cfg.kernel), dim),
                           cfl=float(solver_cfg.cfl), stages=int(make_integrator(str(solver_cfg.integrator))[1]))
 

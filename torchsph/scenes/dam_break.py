@@ -7,7 +7,11 @@ energy equation. The pressure term has the kernel-gradient correction (``kernel_
 the water holds no tension (``tension=false``: p >= 0, rho >= rho0, as a free-surface liquid at
 ambient pressure; it removes the drag that a stretched tip otherwise feels): together they halve
 the surge-front lag at H/dx = 40 (results/validation/validation_dam_break.md). ``scene.kernel_correction=false
-scene.tension=true scene.alpha=0.02`` is the plain delta-SPH of the earlier runs.
+scene.tension=true scene.alpha=0.02`` is the plain delta-SPH of the earlier runs. Spray particles (at
+most about two neighbours: kernel moment tr(M_i)/2 < ``spray_moment``) are held at rho0 and p = 0
+in every stage and their pairs get the extra artificial viscosity ``spray_alpha``
+(``ambient_spray``, torchsph.spray), so that two of them that meet coalesce instead of bouncing
+off each other's continuity pressure; ``scene.ambient_spray=false`` is the earlier model.
 The fluid starts at rest in hydrostatic equilibrium, p = rho0 g (H - y).
 
 Diagnostics (per output frame): ``front_x`` = largest x of a fluid particle (m); ``p_wall_P1``,
@@ -45,6 +49,7 @@ from ..domain import Domain
 from ..eos import Tait
 from ..probes import box_max, box_mean, segment_average, wall_force_pressure
 from ..state import FLUID, SOLID_WALL
+from ..spray import DEFAULT_ALPHA, DEFAULT_MIN_MOMENT, AmbientSpray
 from ..terms import ArtificialViscosity, Continuity, DensityDiffusion, Gravity, PressureGradient
 from . import Discretisation, Scene, register, water_tank
 
@@ -77,6 +82,9 @@ class DamBreakConfig:
     delta: float = 0.1  # density diffusion
     kernel_correction: bool = True  # Bonet-Lok corrected gradient in the pressure term
     tension: bool = False  # False: no tension, p = max(p, 0) and rho = max(rho, rho0) after each stage
+    ambient_spray: bool = True  # spray (support moment < spray_moment) at rho0, p = 0 in every stage (torchsph.spray)
+    spray_moment: float = DEFAULT_MIN_MOMENT  # tr(M_i)/d below which a particle is spray (0.25: <= 2 neighbours)
+    spray_alpha: float = DEFAULT_ALPHA  # extra artificial viscosity (Monaghan alpha) of the pairs with a spray particle
     wall_layers: int = 3
     frame_dt: float = 0.01  # s
     wall_sensor: str = "shepard"  # the sensor of p_wall_P1 / p_wall_P2: one of WALL_SENSORS (see the module doc)
@@ -102,6 +110,11 @@ class DamBreakConfig:
             raise ConfigError(f"scene.wall_sensor must be one of {', '.join(WALL_SENSORS)}, got {c.wall_sensor!r}")
         if c.probe_every < 0:
             raise ConfigError(f"scene.probe_every must be >= 0, got {c.probe_every}")
+        if not 0.0 < c.spray_moment < 1.0:
+            raise ConfigError(f"scene.spray_moment must lie between 0 and 1 (a fraction of a full support), "
+                              f"got {c.spray_moment}")
+        if not 0.0 <= c.spray_alpha <= 1.0:
+            raise ConfigError(f"scene.spray_alpha must lie between 0 and 1, got {c.spray_alpha}")
 
 
 @register("dam_break", DamBreakConfig)
@@ -117,7 +130,7 @@ def build(c: DamBreakConfig, d: Discretisation) -> Scene:
         ArtificialViscosity(alpha=c.alpha, beta=c.beta),
         DensityDiffusion(delta=c.delta, c0=c.c0, rho0=c.rho0, gravity=g),
         Gravity(g),
-    )
+    ) + ((AmbientSpray(rho_ambient=c.rho0, min_moment=c.spray_moment, alpha=c.spray_alpha),) if c.ambient_spray else ())
     pad = tank.pad
     # open top: spray from the run-up jet rises above the walls (at H/dx = 80 past 3 H at t* = 4.35,
     # at H/dx = 160 a droplet past 6 H at t* = 4.98) and falls back. The cell grid reaches twice the
