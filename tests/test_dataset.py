@@ -417,3 +417,11 @@ def test_the_parameters_of_kept_and_replaced_seeds_are_read_and_drawn(tmp_path, 
     assert set(kept) == {"column_aspect", "velocity_noise"} and len(kept["column_aspect"]) == 5
     assert len(replaced["column_aspect"]) == 1  # the injected failure, with the parameters it had drawn
     assert mod.main([str(root), "--png", str(tmp_path / "p.png")]) == 0 and (tmp_path / "p.png").stat().st_size > 5000
+
+
+def test_the_dam_break_recipes_turn_the_spray_model_on_and_the_scene_leaves_it_off():
+    from torchsph.scenes.dam_break import DamBreakConfig
+
+    assert DamBreakConfig().ambient_spray is False  # its two extra pair passes cost 20-60 % a step on a GPU
+    for recipe in ("dam_break_2d", "dam_break_2d_lb"):
+        assert compose([f"dataset={recipe}"]).scene.ambient_spray is True

@@ -205,10 +205,8 @@ def test_whole_step_compile_launches_an_eighth_of_the_work_of_the_rhs_scope(monk
     assert rhs["interactions"] == step["interactions"] == "fused"
     assert rhs["step"] > 100 and rhs["rebuild_step"] > rhs["step"]
     assert step["step"] <= rhs["step"] / 8 and step["rebuild_step"] <= rhs["rebuild_step"] / 8
-    # what is left: per RK stage one wall-pressure and one rates call of the fused kernel, and per
-    # step two rates calls for the dam break's spray (scene.ambient_spray, torchsph.spray: the
-    # support moment and the spray viscosity)
-    assert step["step_top"].get("torchsph_cpu::wcsph_rates") == 3 + 2
+    # what is left: per RK stage one wall-pressure and one rates call of the fused kernel
+    assert step["step_top"].get("torchsph_cpu::wcsph_rates") == 3
 
 
 def test_eager_step_carries_the_stage_labels():

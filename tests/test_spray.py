@@ -142,7 +142,7 @@ def test_resolved_liquid_is_bit_identical():
 def test_moment_values():
     """support_moment: 0 alone, at most 0.114 per neighbour (Wendland C2, h = 1.3 dx), about 1 in
     a full support; the initial column's top corner (0.381) is above the default threshold."""
-    cfg = compose([f"scene.H_over_dx={H_OVER_DX}"])
+    cfg = compose([f"scene.H_over_dx={H_OVER_DX}", "scene.ambient_spray=true"])
     sol = Solver(build_scene(cfg), OmegaConf.to_object(cfg.solver), "cpu", torch.float64)
     s = sol.initial_state()
     nb = sol.allocate(s)

@@ -192,3 +192,18 @@ def test_step_time_script_times_every_variant_and_checks_the_recorded_step(datas
     assert c["variant"] == "check graph" and sorted(set(c["unrolls"])) == [0, 1]
     assert c["loss_max_rel"] <= 1e-6 and c["param_max_rel"] <= 1e-6
     assert res["device"].startswith("cpu") and res["gpu"] is None and "| graph | 32 |" in p.stdout
+
+
+def test_a_step_that_cannot_be_recorded_is_named_where_it_waits():
+    """record_graph(check_sync=True) turns the sync-debug error of an operation that waits for the
+    host into a message with the package's innermost frame (the frame finder, on the CPU)."""
+    from types import SimpleNamespace
+
+    from torchsph.config import ConfigError, require_positive
+    from torchsph.graphs import _where_in_package
+
+    try:
+        require_positive(SimpleNamespace(dx=0.0), ["dx"])
+    except ConfigError as err:
+        where = _where_in_package(err)
+    assert where.startswith("config.py:") and where.endswith("in require_positive")

@@ -34,17 +34,42 @@ from .neighbors import NeighborList
 from .state import Carry, ParticleState
 
 
-def record_graph(owner, body, state, warmup: int = 2, capture_error_mode: str = "global"):
+def _where_in_package(err: BaseException) -> str:
+    """'file:line in function' of the innermost frame of this package in ``err``'s traceback."""
+    import traceback
+
+    frames = [f for f in traceback.extract_tb(err.__traceback__) if "torchsph" in f.filename.replace("\\", "/")]
+    if not frames:
+        return "outside torchsph"
+    f = frames[-1]
+    return f"{f.filename.split('torchsph', 1)[-1].lstrip('/')}:{f.lineno} in {f.name}"
+
+
+def record_graph(owner, body, state, warmup: int = 2, capture_error_mode: str = "global", check_sync: bool = False):
     """Record ``body`` as a CUDA graph in ``owner.pool`` (made on first use), after ``warmup`` calls
     on a side stream (lazy initialisation, allocator warm-up); the tensors ``state`` are put back
-    to their values before the warm-up, so that recording changes nothing."""
+    to their values before the warm-up, so that recording changes nothing. ``check_sync``: the
+    last warm-up call runs under ``torch.cuda.set_sync_debug_mode("error")``, so that an operation
+    that waits for the host (``.item()``, a device-to-host copy, a size known only on the device),
+    which a graph cannot hold, is a RuntimeError naming where it is, instead of a failed capture."""
     state = list(state)
     saved = [t.clone() for t in state]
     side = torch.cuda.Stream()
     side.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(side):
-        for _ in range(warmup):
-            body()
+        for k in range(warmup):
+            if not (check_sync and k == warmup - 1):
+                body()
+                continue
+            prev = torch.cuda.get_sync_debug_mode()
+            torch.cuda.set_sync_debug_mode("error")
+            try:
+                body()
+            except RuntimeError as err:
+                raise RuntimeError(f"this step cannot be recorded as a CUDA graph: it waits for the host at "
+                                   f"{_where_in_package(err)} ({str(err).splitlines()[0][:160]})") from err
+            finally:
+                torch.cuda.set_sync_debug_mode(prev)
     torch.cuda.current_stream().wait_stream(side)
     with torch.no_grad():
         for t, v in zip(state, saved):

@@ -20,6 +20,7 @@ defaults:
   - override /scene: dam_break
 
 scene:
+  ambient_spray: true   # spray held at the ambient state (torchsph.spray): fewer retired particles, no elastic kicks
   H_over_dx: 50
   H: 1.0
   column_length: 2.0

@@ -11,9 +11,10 @@ A split file holds one group per trajectory, ``00000``, ``00001``, ... (in the s
 
     position       (T, N, dim)  float32, gzip    m
     particle_type  (N,)         int32            FLUID 0, SOLID_WALL 1 (LagrangeBench numbering)
-    velocity       (T, N, dim)  float32, gzip    m/s (the solver's, not a difference of positions)  \ only those
-    density        (T, N)       float32, gzip    kg/m^3                                              | named in
-    pressure       (T, N)       float32, gzip    Pa                                                  / dataset.fields
+    velocity       (T, N, dim)  float32, gzip    m/s (the solver's, not a difference of positions)  (these three
+    density        (T, N)       float32, gzip    kg/m^3                                               only when
+    pressure       (T, N)       float32, gzip    Pa                                                   dataset.fields
+                                                                                                      names them)
     time           (T,)         float64          s, t_k = k frame_dt exactly
     max_speed      (T,)         float64          m/s, the largest fluid speed of the frame (a member's
                                                  own diagnostic, also when it ran in a batch)

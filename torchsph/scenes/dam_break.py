@@ -7,11 +7,13 @@ energy equation. The pressure term has the kernel-gradient correction (``kernel_
 the water holds no tension (``tension=false``: p >= 0, rho >= rho0, as a free-surface liquid at
 ambient pressure; it removes the drag that a stretched tip otherwise feels): together they halve
 the surge-front lag at H/dx = 40 (results/validation/validation_dam_break.md). ``scene.kernel_correction=false
-scene.tension=true scene.alpha=0.02`` is the plain delta-SPH of the earlier runs. Spray particles (at
-most about two neighbours: kernel moment tr(M_i)/2 < ``spray_moment``) are held at rho0 and p = 0
-in every stage and their pairs get the extra artificial viscosity ``spray_alpha``
-(``ambient_spray``, torchsph.spray), so that two of them that meet coalesce instead of bouncing
-off each other's continuity pressure; ``scene.ambient_spray=false`` is the earlier model.
+scene.tension=true scene.alpha=0.02`` is the plain delta-SPH of the earlier runs. With
+``scene.ambient_spray=true`` (the dataset recipes' choice; off by default: its two extra pair
+passes a step cost 20 % at 6.5k to 60 % at 4M particles on an H100, docs/robustness.md) spray
+particles (at most about two neighbours: kernel moment tr(M_i)/2 < ``spray_moment``) are held at
+rho0 and p = 0 in every stage and their pairs get the extra artificial viscosity ``spray_alpha``
+(torchsph.spray), so that two of them that meet coalesce instead of bouncing off each other's
+continuity pressure.
 The fluid starts at rest in hydrostatic equilibrium, p = rho0 g (H - y).
 
 Diagnostics (per output frame): ``front_x`` = largest x of a fluid particle (m); ``p_wall_P1``,
@@ -82,7 +84,7 @@ class DamBreakConfig:
     delta: float = 0.1  # density diffusion
     kernel_correction: bool = True  # Bonet-Lok corrected gradient in the pressure term
     tension: bool = False  # False: no tension, p = max(p, 0) and rho = max(rho, rho0) after each stage
-    ambient_spray: bool = True  # spray (support moment < spray_moment) at rho0, p = 0 in every stage (torchsph.spray)
+    ambient_spray: bool = False  # spray (support moment < spray_moment) at rho0, p = 0 in every stage (torchsph.spray); on in the dataset recipes
     spray_moment: float = DEFAULT_MIN_MOMENT  # tr(M_i)/d below which a particle is spray (0.25: <= 2 neighbours)
     spray_alpha: float = DEFAULT_ALPHA  # extra artificial viscosity (Monaghan alpha) of the pairs with a spray particle
     wall_layers: int = 3

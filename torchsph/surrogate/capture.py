@@ -61,7 +61,7 @@ def cuda_graph_capture(step: "GraphedTrainStep", body: Callable[[], None], warmu
     state and the parameters are restored to their values before the warm-up
     (torchsph.graphs.record_graph). thread_local: a data loader's pin-memory thread may allocate
     page-locked memory meanwhile."""
-    return record_graph(step, body, step.state_tensors(), warmup, capture_error_mode="thread_local")
+    return record_graph(step, body, step.state_tensors(), warmup, capture_error_mode="thread_local", check_sync=True)
 
 
 class DirectReplay:
