@@ -17,8 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.interpolate import CubicSpline
-from scipy.special import dawsn, j0
 
 __all__ = [
     "gaussian_pulse_2d",
@@ -62,6 +60,7 @@ def _pulse_quadrature(r: np.ndarray, t: np.ndarray, amplitude: float, sigma: flo
     """Direct Hankel-integral quadrature at each (r, t) pair (1D arrays of equal length).
 
     Points are sorted by phase span r + c t and processed in blocks, each with its own nodes."""
+    from scipy.special import j0  # scipy on first use: the package imports without it
     out = np.empty(r.shape)
     span = r + c * t
     order = np.argsort(span, kind="stable")
@@ -101,6 +100,7 @@ def gaussian_pulse_2d(r, t, amplitude: float, sigma: float, c: float) -> np.ndar
         sigma: Gaussian width [m].
         c: sound speed [m/s].
     """
+    from scipy.interpolate import CubicSpline
     r, t = np.broadcast_arrays(np.abs(np.asarray(r, float)), np.abs(np.asarray(t, float)))
     shape = r.shape
     r, t = r.ravel(), t.ravel()
@@ -139,6 +139,7 @@ def gaussian_pulse_centre(t, amplitude: float, sigma: float, c: float) -> np.nda
     -A sigma^2 / (c t)^2 (1 + O(tau^-2)) at large t: the 2D wake behind the pulse.
 
     Args: t [s] (array), amplitude A [Pa], sigma [m], c [m/s]."""
+    from scipy.special import dawsn
     tau = np.abs(np.asarray(t, float)) * c / sigma
     return amplitude * (1.0 - np.sqrt(2.0) * tau * dawsn(tau / np.sqrt(2.0)))
 

@@ -9,5 +9,7 @@ as one particle system), ``pipeline`` (the job: plan, run, resume, replace blown
 ``layout`` (the files), ``merge`` (the split files and metadata.json), ``stats`` (LagrangeBench's
 normalisation statistics), ``check`` (the validator). Recipes: ``conf/dataset/*.yaml``; see
 datasets/README.md.
+
+The job's entry point is ``torchsph.dataset.pipeline.generate(cfg)``. The package imports none of
+its modules itself, so that the checker (h5py and numpy) starts without torch.
 """
-from .pipeline import generate, prepare  # noqa: F401

@@ -176,7 +176,7 @@ def check_dataset(root: Path) -> dict:
 
 def draw(root: Path, result: dict, png: Path) -> Path:
     """check.png: up to three training trajectories at four times, histograms of the normalised
-    velocities and accelerations (all trajectories of the training split, fluid particles)."""
+    velocities and accelerations (fluid particles of those trajectories)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -188,11 +188,15 @@ def draw(root: Path, result: dict, png: Path) -> Path:
     dim = int(meta["dim"])
     fig, axes = plt.subplots(len(shown) + 1, 4, figsize=(14, 3.0 * (len(shown) + 1)), squeeze=False)
     (lo0, hi0), (lo1, hi1) = meta["bounds"][0], meta["bounds"][-1]
+    vs, as_ = [], []
     for r, (path, g) in enumerate(shown):
         with h5py.File(path, "r") as f:
             pos = f[g]["position"][()]
             pt = f[g]["particle_type"][()]
             seed = f[g].attrs.get("seed", "?")
+        v, a = displacements(pos, pt, meta["bounds"], meta["periodic_boundary_conditions"])
+        vs.append(((v - np.array(meta["vel_mean"])) / np.array(meta["vel_std"])).reshape(-1, dim))
+        as_.append(((a - np.array(meta["acc_mean"])) / np.array(meta["acc_std"])).reshape(-1, dim))
         T = pos.shape[0]
         for c, k in enumerate(np.linspace(0, T - 1, 4).round().astype(int)):
             ax = axes[r, c]
@@ -206,13 +210,6 @@ def draw(root: Path, result: dict, png: Path) -> Path:
             ax.set_aspect("equal")
             ax.set_title(f"{g} (seed {seed}), frame {k}", fontsize=8)
             ax.tick_params(labelsize=6)
-    vs, as_ = [], []
-    for path, g in train[:10]:
-        with h5py.File(path, "r") as f:
-            v, a = displacements(f[g]["position"][()], f[g]["particle_type"][()], meta["bounds"],
-                                 meta["periodic_boundary_conditions"])
-        vs.append(((v - np.array(meta["vel_mean"])) / np.array(meta["vel_std"])).reshape(-1, dim))
-        as_.append(((a - np.array(meta["acc_mean"])) / np.array(meta["acc_std"])).reshape(-1, dim))
     V, A = np.concatenate(vs), np.concatenate(as_)
     for c, (data, name) in enumerate(((V, "velocity"), (A, "acceleration"))):
         for ax_i in range(dim):

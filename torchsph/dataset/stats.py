@@ -40,10 +40,22 @@ def _means(arr: np.ndarray) -> np.ndarray:
 
 
 def moments(pos: np.ndarray, ptype: np.ndarray, bounds=None, periodic=None) -> np.ndarray:
-    """(4, d): <v>, var(v), <a>, var(a) of one trajectory (float64)."""
-    v, a = displacements(pos, ptype, bounds=bounds, periodic=periodic)
-    v, a = v.reshape(-1, v.shape[-1]), a.reshape(-1, a.shape[-1])
-    return np.stack([v.mean(0), v.var(0), a.mean(0), a.var(0)])
+    """(4, d): <v>, var(v), <a>, var(a) of one trajectory (float64; the displacements of
+    ``displacements``, taken in one pass from the fluid columns of the stored positions)."""
+    x = np.take(pos, np.flatnonzero(np.asarray(ptype) == FLUID), axis=1)
+    v = np.subtract(x[1:], x[:-1], dtype=np.float64)
+    if periodic is not None and any(periodic):
+        L = np.array([hi - lo for lo, hi in bounds], dtype=np.float64)
+        per = np.asarray(periodic, dtype=bool)
+        v[..., per] -= L[per] * np.round(v[..., per] / L[per])
+    a = v[1:] - v[:-1]
+    out = []
+    for arr in (v, a):
+        r = arr.reshape(-1, arr.shape[-1])
+        mean = r.mean(0)
+        c = r - mean
+        out += [mean, np.einsum("ij,ij->j", c, c) / max(r.shape[0], 1)]
+    return np.stack(out)
 
 
 def _moments_of(args):
