@@ -17,10 +17,11 @@
 #   hydro        the hydrostatic tank to t* = 100 at resolution HY_RES
 #   dataset      scripts/benchmarks/dataset_speed.py --full: solo and batched step times, then the whole
 #                dam_break_2d recipe (and DS_RECIPES) from the command to a checked dataset
-#                (DS_BATCHES, DS_STEPS, DS_RECIPES; DS_ARGS: more arguments, e.g. --profile)
+#                (DS_BATCHES, empty for the whole recipes alone; DS_STEPS, DS_RECIPES; DS_ARGS: more
+#                arguments, e.g. --profile)
 #   spray        scripts/benchmarks/spray_speed.py: the 2D dam break to t = 4 s at H/dx = SPRAY_RES
-#                (100,50), the default model (spray at the ambient state) and the elastic one side by
-#                side: the largest fluid speed, where (neighbours), retired particles
+#                (100,50), the spray model (scene.ambient_spray=true) and the elastic one (the
+#                scene's default) side by side: the largest fluid speed, where (neighbours), retired particles
 #                (OUTDIR/spray/spray_speed.json; SPRAY_ARGS: more arguments, e.g. --set scene.beta=1)
 #
 # Options (environment variables, all optional):
@@ -42,7 +43,7 @@
 # A failed step prints the tail of its log. Exit status: the number of failed steps (0: all passed).
 set -u
 if [ $# -lt 1 ] || [ "$1" = "-h" ] || [ "$1" = "--help" ]; then
-  sed -n '2,37p' "$0" | sed 's/^# \{0,1\}//'
+  sed -n '2,/^set -u/p' "$0" | grep '^#' | sed 's/^# \{0,1\}//'
   exit 2
 fi
 OUT=$1
@@ -131,7 +132,7 @@ if __name__ == '__main__':
       device=cuda output.trajectory=false output.plots=false output.progress=false "output.dir=$OUT/runs/hydro" ;;
   dataset)
     step dataset "${DS_TMO:-$T}" python scripts/benchmarks/dataset_speed.py --out "$OUT/dataset_speed" \
-      --batches "${DS_BATCHES:-1,8,32,100}" --steps "${DS_STEPS:-300}" --full \
+      --batches "${DS_BATCHES-1,8,32,100}" --steps "${DS_STEPS:-300}" --full \
       --full-recipes "${DS_RECIPES:-dam_break_2d,dam_break_3d}" ${DS_ARGS:-} ;;
   spray)
     SPRAY_RES=${SPRAY_RES:-100,50}

@@ -4,9 +4,9 @@
   python scripts/benchmarks/spray_speed.py --out results/spray/h100 --device cuda --res 50 100
   python scripts/benchmarks/spray_speed.py --out /tmp/spray --res 50 --restart outputs/h50 --t0 2.0   (CPU)
 
-For each resolution H/dx of ``--res`` and each variant of ``--variants`` (``ambient_spray``: the
-default model, spray particles held at the ambient state, torchsph.spray; ``elastic``:
-``scene.ambient_spray=false``, the earlier model) the reference column (``scene=dam_break``,
+For each resolution H/dx of ``--res`` and each variant of ``--variants`` (``ambient_spray``:
+``scene.ambient_spray=true``, spray particles held at the ambient state, torchsph.spray, the
+dataset recipes' model; ``elastic``: ``scene.ambient_spray=false``, the scene's default) the reference column (``scene=dam_break``,
 H = 1 m) runs to ``--t-end`` (4 s). At every output frame (0.01 s) it records the fastest fluid
 particle: its speed, the number of fluid and wall particles within the kernel support (2h) and its
 support moment tr(M_i)/d (torchsph.spray.support_moment); the number of spray particles (moment
