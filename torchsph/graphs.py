@@ -51,7 +51,8 @@ def record_graph(owner, body, state, warmup: int = 2, capture_error_mode: str = 
     to their values before the warm-up, so that recording changes nothing. ``check_sync``: the
     last warm-up call runs under ``torch.cuda.set_sync_debug_mode("error")``, so that an operation
     that waits for the host (``.item()``, a device-to-host copy, a size known only on the device),
-    which a graph cannot hold, is a RuntimeError naming where it is, instead of a failed capture."""
+    which a graph cannot hold, is a RuntimeError naming where it is, instead of a failed capture;
+    the body is then recorded on the warm-up's own stream (a training step's backward: see below)."""
     state = list(state)
     saved = [t.clone() for t in state]
     side = torch.cuda.Stream()
@@ -77,8 +78,22 @@ def record_graph(owner, body, state, warmup: int = 2, capture_error_mode: str = 
     if owner.pool is None:
         owner.pool = torch.cuda.graph_pool_handle()
     g = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(g, pool=owner.pool, capture_error_mode=capture_error_mode):
-        body()
+    if not check_sync:
+        with torch.cuda.graph(g, pool=owner.pool, capture_error_mode=capture_error_mode):
+            body()
+        return g
+    # a body with a backward: recorded on the warm-up's stream, so that the autograd engine's
+    # stream bookkeeping of the warm-up names the capturing stream; torch's stale-stream override
+    # (where the installed torch has it) redirects any other stream it still holds
+    override = getattr(torch.autograd.graph, "set_override_stale_capture_stream", None)
+    if override is not None:
+        override(True)
+    try:
+        with torch.cuda.graph(g, pool=owner.pool, stream=side, capture_error_mode=capture_error_mode):
+            body()
+    finally:
+        if override is not None:
+            override(False)
     return g
 
 
