@@ -113,28 +113,13 @@ class LagrangeBenchReader:
 
 
 def lagrangebench_statistics(path: Path) -> dict:
-    """vel/acc mean and std as LagrangeBench's compute_statistics_h5 computes them (non-periodic)."""
-    vels, accs, vels_sq, accs_sq = [], [], [], []
-    vel_mean = acc_mean = None
-    for loop in ("mean", "std"):
-        for split in ("train", "valid", "test"):
-            with h5py.File(path / f"{split}.h5", "r") as f:
-                for _, g in f.items():
-                    tag = g["particle_type"][:]
-                    r = g["position"][:][:, tag == 0].astype(np.float64)
-                    vel = r[1:] - r[:-1]
-                    acc = vel[1:] - vel[:-1]
-                    if loop == "mean":
-                        vels.append(vel.mean((0, 1)))
-                        accs.append(acc.mean((0, 1)))
-                    else:
-                        vels_sq.append(np.square(vel - vel_mean).mean((0, 1)))
-                        accs_sq.append(np.square(acc - acc_mean).mean((0, 1)))
-        if loop == "mean":
-            vel_mean, acc_mean = np.stack(vels).mean(0), np.stack(accs).mean(0)
-    vel_std, acc_std = np.stack(vels_sq).mean(0) ** 0.5, np.stack(accs_sq).mean(0) ** 0.5
-    return {"vel_mean": vel_mean, "acc_mean": acc_mean, "vel_std": np.where(vel_std < 1e-7, 1, vel_std),
-            "acc_std": np.where(acc_std < 1e-7, 1, acc_std)}
+    """vel/acc mean and std as LagrangeBench's compute_statistics_h5 computes them (non-periodic):
+    the two-pass restatement of scripts/validation/lagrangebench_check.py, without JAX."""
+    spec = importlib.util.spec_from_file_location("lagrangebench_check", ROOT / "scripts" / "validation" /
+                                                  "lagrangebench_check.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.statistics(path)
 
 
 def compose(overrides):

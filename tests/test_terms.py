@@ -163,23 +163,28 @@ def test_local_hydrostatic_density_diffusion_vanishes_on_the_compressible_column
         DensityDiffusion(delta=0.1, c0=c0, rho0=1000.0, gravity=(0.0, -g), hydrostatic="exact")
 
 
-def _half_plane(rows_above=None):
+def _water_at_rest(pos, p, lo, hi, kernel_name="wendland_c2"):
+    """Fluid at rest on ``pos`` (rho0 = 1000 kg/m^3, pressure ``p``) in the box lo-hi, in cell order,
+    with its pairs: (state, pairs)."""
+    n = pos.shape[0]
+    rho = torch.full((n,), 1000.0, dtype=torch.float64)
+    s = ParticleState(pos=pos, vel=torch.zeros(n, 2, dtype=torch.float64), rho=rho, p=p,
+                      cs=torch.full((n,), 20.0, dtype=torch.float64), m=rho * DX**2,
+                      ptype=torch.zeros(n, dtype=torch.int8), pid=torch.arange(n))
+    kernel = make_kernel(kernel_name, 2)
+    dom = Domain(lo, hi)
+    nbrs = NeighborSearch(dom, kernel.support * H).allocate(pos)
+    s = s.permute(nbrs.order)
+    return s, make_pairs(s.pos, nbrs, kernel, H, dom)
+
+
+def _half_plane():
     """A lattice filling y <= 0 (its top row at y = -dx/2) with the linear pressure p = -G (y + dx/2),
     zero on the top row, and its pairs: (state, pairs, top row mask, grad p)."""
     n_side = 16
     pos = lattice((0.0, -n_side * DX), (n_side * DX, 0.0), DX)
-    n = pos.shape[0]
-    rho = torch.full((n,), 1000.0, dtype=torch.float64)
     grad_p = torch.tensor([0.0, -9810.0], dtype=torch.float64)
-    p = (pos[:, 1] + 0.5 * DX) * grad_p[1]
-    s = ParticleState(pos=pos, vel=torch.zeros(n, 2, dtype=torch.float64), rho=rho, p=p,
-                      cs=torch.full((n,), 20.0, dtype=torch.float64), m=rho * DX**2,
-                      ptype=torch.zeros(n, dtype=torch.int8), pid=torch.arange(n))
-    kernel = make_kernel("wendland_c2", 2)
-    dom = Domain((-1.0, -3.0), (3.0, 1.0))
-    nbrs = NeighborSearch(dom, kernel.support * H).allocate(pos)
-    s = s.permute(nbrs.order)
-    pr = make_pairs(s.pos, nbrs, kernel, H, dom)
+    s, pr = _water_at_rest(pos, (pos[:, 1] + 0.5 * DX) * grad_p[1], (-1.0, -3.0), (3.0, 1.0))
     mid = (s.pos[:, 0] > 4 * DX) & (s.pos[:, 0] < (n_side - 4) * DX)
     return s, pr, mid & (s.pos[:, 1] > -DX), grad_p
 
@@ -205,14 +210,6 @@ def test_eigenvalue_guard_corrects_the_free_surface_row_and_the_trace_guard_does
 def test_eigenvalue_guard_leaves_a_one_row_chain_uncorrected():
     """A single row of particles: M is singular across the row (lambda_min = 0), so L = I."""
     pos = lattice((0.0, 0.0), (12 * DX, DX), DX)
-    n = pos.shape[0]
-    rho = torch.full((n,), 1000.0, dtype=torch.float64)
-    s = ParticleState(pos=pos, vel=torch.zeros(n, 2, dtype=torch.float64), rho=rho, p=torch.zeros(n, dtype=torch.float64),
-                      cs=torch.full((n,), 20.0, dtype=torch.float64), m=rho * DX**2,
-                      ptype=torch.zeros(n, dtype=torch.int8), pid=torch.arange(n))
-    kernel = make_kernel("wendland_c2", 2)
-    dom = Domain((-1.0, -1.0), (3.0, 1.0))
-    nbrs = NeighborSearch(dom, kernel.support * H).allocate(pos)
-    s = s.permute(nbrs.order)
-    L = kernel_gradient_correction(s, make_pairs(s.pos, nbrs, kernel, H, dom))
+    s, pr = _water_at_rest(pos, torch.zeros(pos.shape[0], dtype=torch.float64), (-1.0, -1.0), (3.0, 1.0))
+    L = kernel_gradient_correction(s, pr)
     assert torch.equal(L, torch.eye(2, dtype=torch.float64).expand_as(L))

@@ -48,13 +48,20 @@ REQUIRED = ("dim", "dx", "dt", "write_every", "bounds", "periodic_boundary_condi
 INPUT_SEQ_LENGTH, PUSHFORWARD_UNROLL, ROLLOUT_STEPS = 6, 3, 20  # LagrangeBench 0.2.0 defaults
 
 
-def statistics(folder: Path, displacement):
-    """vel/acc mean and std (fluid only, per axis; displacement per frame) as compute_statistics_h5."""
+def statistics(folder: Path, displacement=None):
+    """vel/acc mean and std (fluid only, per axis; displacement per frame) as compute_statistics_h5.
+    ``displacement``: JAX-SPH's displacement function (vmapped over frames and particles); None:
+    the plain difference in float64 (a box without periodic sides; no JAX needed)."""
     import h5py
     import numpy as np
-    from jax import vmap
 
-    disp = vmap(vmap(displacement, in_axes=(0, 0)))
+    if displacement is None:
+        def disp(a, b):
+            return a.astype(np.float64) - b
+    else:
+        from jax import vmap
+
+        disp = vmap(vmap(displacement, in_axes=(0, 0)))
     vels, accs, vels_sq, accs_sq = [], [], [], []
     vel_mean = acc_mean = None
     for loop in ("mean", "std"):

@@ -113,17 +113,17 @@ class TrajectoryWriter:
     """Writes one trajectory frame by frame into a temporary file; ``commit`` renames it."""
 
     def __init__(self, path: Path, num_frames: int, particle_type: np.ndarray, dim: int, attrs: dict,
-                 compression: int | None = None, pool=None, fields=OPTIONAL_FIELDS):
+                 compression: int | None = None, fields=OPTIONAL_FIELDS):
         """``compression``: gzip level of the fields (with shuffle, one chunk per frame, the split
-        files' layout, so that the merge copies the chunks as they are); None: uncompressed.
-        ``pool``: a thread pool that compresses the chunks of ``write_frames``. ``fields``: the
-        per-frame fields written beside position (among OPTIONAL_FIELDS)."""
+        files' layout, so that the merge copies the chunks as they are, compressed in the calling
+        thread); None: uncompressed. ``fields``: the per-frame fields written beside position
+        (among OPTIONAL_FIELDS)."""
         self.path = Path(path)
         self.tmp = tmp_name(self.path)
         self.f = h5py.File(self.tmp, "w")
         n = int(particle_type.shape[0])
         self.fluid = np.asarray(particle_type) == 0
-        self.compression, self.pool = compression, pool
+        self.compression = compression
         self.names = ("position",) + tuple(f for f in OPTIONAL_FIELDS if f in set(fields))
         self.f.create_dataset("particle_type", data=particle_type.astype(np.int32))
         filters = {} if compression is None else {"compression": "gzip", "compression_opts": int(compression),
@@ -155,7 +155,7 @@ class TrajectoryWriter:
                 continue
             a = np.asarray(a, np.float32)
             if self.compression is not None:
-                _write_chunks(self.d[name], a, self.compression, self.pool)
+                _write_chunks(self.d[name], a, self.compression, None)
             else:
                 self.d[name][:T] = a
         self.time[:T] = times

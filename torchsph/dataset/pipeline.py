@@ -167,7 +167,7 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
     h = members[0].scene.h
     scene, lay = combine([m.scene for m in members], h)
     B = len(members)
-    pool = _compression_pool()
+    pool = _writer_pool()
     writers = []
     device = str(cfg.device)
     dev_name = torch.cuda.get_device_name(torch.device(device)) if device.startswith("cuda") else \
@@ -179,7 +179,7 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
                  "config_hash": plan.hash,
                  "replaced_seeds": json.dumps([f["seed"] for f in failed_seeds(plan.root, m.slot)])}
         writers.append(layout.TrajectoryWriter(layout.work_path(plan.root, m.slot), ds.num_frames, ptype,
-                                               m.scene.dim, attrs, compression=ds.compression, pool=pool,
+                                               m.scene.dim, attrs, compression=ds.compression,
                                                fields=list(ds.fields or [])))
     ptype0 = scene.state.ptype.numpy()
     grp = groups(lay, ptype0, cfg.device, getattr(torch, cfg.dtype))
@@ -223,7 +223,8 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
         bounds_, periodic = plan.info["bounds"], plan.info["periodic_boundary_conditions"]
         spent = {"copy": 0.0, "prepare": 0.0, "write": 0.0, "close": 0.0}
 
-        def commit(j):  # one member's work file, in a thread of the pool (D2H copy, zlib and fsync release the GIL)
+        def commit(j):  # one member's work file, in a thread of the pool, which also compresses its chunks
+            # (the D2H copy, zlib and fsync release the GIL)
             m, w = members[j], writers[j]
             t0 = time.perf_counter()
             sl, keep = lay.slice(j), m.keep
@@ -234,7 +235,6 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
             pos = np.ascontiguousarray((pos - lay.offsets[j] + m.shift).astype(np.float32)[:, keep])
             mom = moments(pos, m.scene.state.ptype.numpy()[keep], bounds_, periodic)  # of the stored float32 positions
             t2 = time.perf_counter()
-            w.pool = None  # this thread compresses its own chunks
             w.write_frames(times, pos, vel[:, keep], rho[:, keep], p[:, keep])
             t3 = time.perf_counter()
             rf = exits.frame[sl][keep] if exits is not None else np.full(m.n_written, -1)
@@ -266,8 +266,9 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
 _POOL = None
 
 
-def _compression_pool():
-    """The thread pool that compresses work-file chunks (one per process, ``stats.default_workers`` threads)."""
+def _writer_pool():
+    """The thread pool that writes a batch's work files, one member a thread (one pool per process,
+    ``stats.default_workers`` threads)."""
     global _POOL
     if _POOL is None:
         from concurrent.futures import ThreadPoolExecutor
