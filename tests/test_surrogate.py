@@ -278,6 +278,60 @@ def test_radius_graph_matches_brute_force(backend, periodic):
     assert not bool(g2.overflow) and g2.edge_sets() == brute_force_edges(pos, r, dom, valid)
 
 
+@pytest.mark.parametrize("periodic", [False, True])
+def test_compact_edges_are_the_dense_rows_and_overflow_is_flagged(periodic):
+    """layout=compact lists exactly the dense graph's edges, receivers ascending; an edge capacity
+    below the count is an overflow (never a silent truncation), and growing fixes it."""
+    from torchsph.surrogate.graph import RadiusGraph, brute_force_edges, compact_edges
+
+    dom = Domain((0.0, 0.0), (1.0, 1.0), (periodic, periodic))
+    pos, valid = _cloud(2, 300, 2, periodic)
+    rg = RadiusGraph(dom, 0.09, backend="cpp", safety=1.5, layout="compact", edge_safety=1.1)
+    g = rg(pos, valid)
+    el = g.edges
+    assert not bool(g.overflow) and el is not None
+    count = int(g.mask.sum())
+    assert el.mask.shape[0] == rg.edge_capacity(2) >= 1.1 * count and int(el.mask.sum()) == count
+    sets = [set() for _ in range(pos.shape[0] * pos.shape[1])]
+    for j, i in zip(el.senders[el.mask].tolist(), el.receivers[el.mask].tolist()):
+        sets[i].add(j)
+    assert sets == brute_force_edges(pos, 0.09, dom, valid) == g.edge_sets()
+    assert bool((el.receivers[el.mask].diff() >= 0).all())
+    short, too_many = compact_edges(g.senders, g.mask, count - 1)
+    assert bool(too_many) and int(short.mask.sum()) == count - 1
+    rg._edge_capacity = {k: count - 1 for k in rg._edge_capacity}
+    assert bool(rg(pos, valid).overflow)
+    rg.grow(pos)
+    assert not bool(rg(pos, valid).overflow)
+    with pytest.raises(ValueError, match="graph.layout"):
+        RadiusGraph(dom, 0.09, layout="sparse")
+
+
+@pytest.mark.parametrize("aggregate", ["delta", "updated"])
+def test_gns_on_compact_edges_equals_dense_rows(aggregate):
+    """The GNS on the flat edge list gives the dense rows' output and gradients (float64)."""
+    from torchsph.surrogate.graph import compact_edges
+    from torchsph.surrogate.model import GNS, GNSConfig
+
+    torch.manual_seed(1)
+    net = GNS(4, 3, 2, GNSConfig(num_mp_steps=2, latent_size=8, aggregate=aggregate)).double()
+    M, K = 30, 5
+    nodes, edges = torch.randn(M, 4, dtype=torch.float64), torch.randn(M, K, 3, dtype=torch.float64)
+    senders, mask = torch.randint(0, M, (M, K)), torch.rand(M, K) > 0.4
+    ptype = torch.zeros(M, dtype=torch.long)
+    el, too_many = compact_edges(senders, mask, int(mask.sum()) + 7)
+    assert not bool(too_many)
+    assert torch.equal(el.senders[el.mask], senders[mask])  # the entries keep the rows' order
+    compact_in = torch.zeros(el.mask.numel(), 3, dtype=torch.float64)
+    compact_in[:int(mask.sum())] = edges[mask]
+    out_d = net(nodes, edges, ptype, senders, mask)
+    gd = torch.autograd.grad(out_d.square().sum(), list(net.parameters()))
+    out_c = net(nodes, compact_in, ptype, el.senders, el.mask, el.receivers)
+    gc = torch.autograd.grad(out_c.square().sum(), list(net.parameters()))
+    assert torch.allclose(out_c, out_d, rtol=1e-12, atol=1e-12)
+    assert all(torch.allclose(a, b, rtol=1e-10, atol=1e-12) for a, b in zip(gc, gd))
+
+
 def test_radius_graph_matches_torch_cluster():
     torch_cluster = pytest.importorskip("torch_cluster", reason="torch-cluster is not installed (optional cross-check)")
     from torchsph.surrogate.graph import RadiusGraph
@@ -354,6 +408,26 @@ def test_training_lowers_the_loss_and_resumes_exactly(dataset, tmp_path):
     assert sorted(resumed.losses) == [6, 7]
     for s in (6, 7):
         assert resumed.losses[s] == pytest.approx(full.losses[s], rel=1e-6, abs=0)
+
+
+def test_compact_layout_trains_as_the_dense_one(dataset, tmp_path):
+    """graph.layout=compact: the same losses as the dense rows, step by step (the same sums in
+    another order); bad values of the new keys are one-line errors."""
+    from torchsph.config import ConfigError
+    from torchsph.surrogate.train import fit
+
+    runs = {}
+    for layout in ("dense", "compact"):
+        rec = _Losses()
+        fit(_cfg(dataset, tmp_path / layout, "trainer.max_steps=12", "trainer.val_check_interval=1000",
+                 "trainer.checkpoint_every_n_steps=1000", f"graph.layout={layout}", "trainer.matmul_precision=high"),
+            callbacks=[rec])
+        runs[layout] = [rec.losses[k] for k in sorted(rec.losses)]
+    assert len(runs["compact"]) == 12
+    assert runs["compact"] == pytest.approx(runs["dense"], rel=1e-4)
+    for bad, match in (("trainer.matmul_precision=tf32", "matmul_precision"), ("trainer.compile=fast", "trainer.compile")):
+        with pytest.raises(ConfigError, match=match):
+            fit(_cfg(dataset, tmp_path / "bad", "trainer.max_steps=1", bad))
 
 
 @pytest.mark.parametrize("start,kinematic", [("clean", "model"), ("noisy", "truth")])

@@ -50,7 +50,7 @@ def _sync(device):
 
 
 def module_and_optimizer(dataset: Path, device: str, compile_: bool, model_overrides: dict, cuda_graph: bool = False,
-                         fused: str = "auto", graph_safety: float = 2.0, unrolls: int = 0):
+                         fused: str = "auto", graph_safety: float = 2.0, unrolls: int = 0, layout: str = "dense"):
     """(GNSModule of GNS-10-128 with ``model_overrides``, its AdamW, the train windows): the
     training setup that the step-time and profile scripts time (default noise; ``unrolls`` > 0:
     pushforward of 0 or ``unrolls`` frames with equal probability from step 1, else none). The
@@ -68,7 +68,8 @@ def module_and_optimizer(dataset: Path, device: str, compile_: bool, model_overr
     train = {"noise_std": None, **push, "seed": 0, "cuda_graph": bool(cuda_graph)}
     optim = {"lr": 5e-4, "lr_final": 1e-6, "lr_decay_rate": 0.1, "lr_decay_steps": 1e5, "weight_decay": 1e-8,
              "fused": fused}
-    module = GNSModule(model, train, optim, {"rollout_steps": 20}, {"backend": "auto", "safety": float(graph_safety)},
+    module = GNSModule(model, train, optim, {"rollout_steps": 20},
+                       {"backend": "auto", "safety": float(graph_safety), "layout": layout},
                        str(dataset), None, compile_).to(device)
     dev = torch.device(device)
     opt = adamw(module.model.parameters(), optim, dev, capturable=cuda_graph and dev.type == "cuda")
@@ -157,21 +158,26 @@ def graph_size(module, device, batch: dict) -> dict:
     sim = module.simulator(device)
     pos = batch["position"][:, :, module.I - 1].float()
     g = sim.graph(pos, batch["particle_type"] != -1)
-    return {"slots": int(g.senders.shape[1]), "edges": int(g.mask.sum())}
+    out = {"slots": int(g.senders.shape[1]), "edges": int(g.mask.sum())}
+    if g.edges is not None:
+        out["edge_capacity"] = int(g.edges.mask.shape[0])
+    return out
 
 
 def measure(dataset: Path, device: str, compile_: bool, precision: str, steps: int, warmup: int, batch: int,
             model_overrides: dict, cuda_graph: bool = False, capture: str = "cuda", fused: str = "auto",
-            graph_safety: float = 2.0) -> dict:
+            graph_safety: float = 2.0, layout: str = "dense", matmul: str = "highest") -> dict:
     from torchsph.surrogate.capture import GraphedTrainStep
 
     torch.manual_seed(0)
+    torch.set_float32_matmul_precision(matmul)
     module, opt, windows = module_and_optimizer(dataset, device, compile_, model_overrides, cuda_graph, fused,
-                                                graph_safety)
+                                                graph_safety, layout=layout)
     batches = _batches(windows, device, batch)
     amp = torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=precision == "bf16")
     out = {"variant": ("compiled+graph" if compile_ else "graph") if cuda_graph else ("compiled" if compile_ else "eager"),
            "compile": compile_, "cuda_graph": cuda_graph, "precision": precision, "batch_size": batch,
+           "layout": layout, "matmul_precision": matmul,
            "optimizer": "fused" if any(g.get("fused") for g in opt.param_groups) else
            ("foreach" if torch.device(device).type == "cuda" else "loop")}
     if cuda_graph:
@@ -242,9 +248,10 @@ def _isolated(argv: list, k: int, timeout: float, job) -> dict:
     """Job k of this command line in a child process: its row, or one that says how it failed."""
     import subprocess
 
-    kind, c, p, g = job
+    kind, c, p, g, lay, mm = job
     name = ("compiled+graph" if c else "graph") if g else ("compiled" if c else "eager")
-    base = {"variant": name if kind == "measure" else "check " + name, "compile": c, "cuda_graph": g, "precision": p}
+    base = {"variant": name if kind == "measure" else "check " + name, "compile": c, "cuda_graph": g, "precision": p,
+            "layout": lay, "matmul_precision": mm}
     try:
         proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), *argv, "--job", str(k)],
                               capture_output=True, text=True, timeout=timeout)
@@ -273,6 +280,11 @@ def main(argv=None) -> int:
     ap.add_argument("--graph-safety", type=float, default=2.0, help="graph.safety: neighbour capacity / the count")
     ap.add_argument("--check", action="store_true", help="compare the recorded step with the eager one")
     ap.add_argument("--check-steps", type=int, default=10)
+    ap.add_argument("--layout", choices=["dense", "compact", "both"], default="dense",
+                    help="graph.layout: dense rows or the compact edge list")
+    ap.add_argument("--matmul", choices=["highest", "high", "both"], default="highest",
+                    help="torch.set_float32_matmul_precision (high: TF32)")
+    ap.add_argument("--compile-mode", default=None, help="torch.compile mode of the compiled variants (e.g. reduce-overhead)")
     ap.add_argument("--num-mp-steps", type=int, default=10)
     ap.add_argument("--latent-size", type=int, default=128)
     ap.add_argument("--isolate", choices=["auto", "on", "off"], default="auto",
@@ -294,22 +306,25 @@ def main(argv=None) -> int:
     res = {"dataset": str(a.dataset), "device": card, "gpu": gpu, "torch": torch.__version__,
            "date": time.strftime("%Y-%m-%d"), "model": f"GNS-{a.num_mp_steps}-{a.latent_size}",
            "capture": a.capture, "graph_safety": a.graph_safety, "rows": [], "checks": []}
-    jobs = [("measure", c, p, g) for c, p, g in variants]
+    layouts = ["dense", "compact"] if a.layout == "both" else [a.layout]
+    matmuls = ["highest", "high"] if a.matmul == "both" else [a.matmul]
+    jobs = [("measure", c, p, g, lay, mm) for lay in layouts for mm in matmuls for c, p, g in variants]
     if a.check:
-        jobs += [("check", c, "32", True) for c in compiles if a.graph != "off"]
+        jobs += [("check", c, "32", True, "dense", "highest") for c in compiles if a.graph != "off"]
 
     def run(job) -> dict:
-        kind, c, p, g = job
+        kind, c, p, g, lay, mm = job
         name = ("compiled+graph" if c else "graph") if g else ("compiled" if c else "eager")
+        cm = (a.compile_mode or True) if c else False
         try:
             if kind == "measure":
-                return measure(a.dataset, a.device, c, p, a.steps, a.warmup, a.batch_size, model, g, a.capture,
-                               a.fused, a.graph_safety)
+                return measure(a.dataset, a.device, cm, p, a.steps, a.warmup, a.batch_size, model, g, a.capture,
+                               a.fused, a.graph_safety, lay, mm)
             return check(a.dataset, a.device, c, a.check_steps, a.batch_size, model, a.capture, a.fused,
                          a.graph_safety)
         except Exception as err:  # one variant failing does not lose the others
             return {"variant": name if kind == "measure" else "check " + name, "compile": c, "cuda_graph": g,
-                    "precision": p, "error": f"{type(err).__name__}: {err}"}
+                    "precision": p, "layout": lay, "matmul_precision": mm, "error": f"{type(err).__name__}: {err}"}
 
     if a.job is not None:  # a child of --isolate: one row on the last line of stdout
         print("ROW " + json.dumps(run(jobs[a.job])), flush=True)
@@ -329,13 +344,14 @@ def main(argv=None) -> int:
         (rows if job[0] == "measure" else checks).append(r)
         save()
         print(json.dumps(r), flush=True)
-    print("| variant | precision | step ms | forward ms |")
-    print("|---|---|---|---|")
+    print("| variant | precision | layout | matmul | step ms | forward ms |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
+        head = f"| {r['variant']} | {r['precision']} | {r.get('layout', 'dense')} | {r.get('matmul_precision', 'highest')} |"
         if "error" in r:
-            print(f"| {r['variant']} | {r['precision']} | error: {r['error'][:80]} | |")
+            print(f"{head} error: {r['error'][:80]} | |")
         else:
-            print(f"| {r['variant']} | {r['precision']} | {r['step_ms']:.3f} | {r['forward_ms']:.3f} |")
+            print(f"{head} {r['step_ms']:.3f} | {r['forward_ms']:.3f} |")
     save()
     return 0
 

@@ -20,6 +20,10 @@ from ..config import ConfigError
 from .model import GNSConfig
 
 
+MATMUL_PRECISIONS = ("highest", "high", "medium")  # torch.set_float32_matmul_precision
+COMPILE_CHOICES = ("auto", "true", "false", "reduce-overhead", "max-autotune-no-cudagraphs")
+
+
 @dataclass
 class TrainConfig:
     batch_size: int = 1  # windows per optimiser step
@@ -55,7 +59,8 @@ class TrainerConfig:
     val_check_interval: int = 10000  # steps between validation rollouts
     checkpoint_every_n_steps: int = 1000  # steps between writes of last.ckpt (also at the end and on a stop)
     log_every_n_steps: int = 100
-    compile: str = "auto"  # torch.compile of the model: auto (on for CUDA) | true | false
+    compile: str = "auto"  # torch.compile of the model: auto (on for CUDA) | true | false | reduce-overhead (compiled, its CUDA graphs) | max-autotune-no-cudagraphs
+    matmul_precision: str = "highest"  # float32 matrix products: highest (fp32) | high (TF32 on tensor cores, JAX's GPU default) | medium (bf16)
     progress: bool = True  # progress bar
 
 
@@ -69,6 +74,8 @@ class EvalConfig:
 class GraphConfig:
     backend: str = "auto"  # auto (cuda on GPUs, cpp on CPUs) | torch | cpp | cuda
     safety: float = 2.0  # neighbour-capacity safety factor at allocation
+    layout: str = "dense"  # edges for the GNS: dense rows (K + 1 slots a particle) | compact (a flat list of capacity edge_safety x the count)
+    edge_safety: float = 1.25  # compact layout: edge capacity / the edge count at allocation
 
 
 @dataclass
@@ -155,6 +162,10 @@ def validate_train(cfg) -> None:
                    ("eval.rollout_steps", cfg.eval.rollout_steps)):
         if not isinstance(v, int) or v < 1:
             raise ConfigError(f"{key} must be a positive integer, got {v}")
+    if str(cfg.trainer.matmul_precision) not in MATMUL_PRECISIONS:
+        raise ConfigError(f"trainer.matmul_precision={cfg.trainer.matmul_precision!r}; choose {' | '.join(MATMUL_PRECISIONS)}")
+    if str(cfg.trainer.compile).lower() not in COMPILE_CHOICES:
+        raise ConfigError(f"trainer.compile={cfg.trainer.compile!r}; choose {' | '.join(COMPILE_CHOICES)}")
     if m.input_seq_length < 2:
         raise ConfigError(f"model.input_seq_length must be >= 2, got {m.input_seq_length}")
     if t.pushforward_start not in ("clean", "noisy"):

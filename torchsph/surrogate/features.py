@@ -87,6 +87,14 @@ def edge_features(last: torch.Tensor, senders: torch.Tensor, mask: torch.Tensor,
     return torch.cat([dr, torch.linalg.vector_norm(dr, dim=-1, keepdim=True)], -1)
 
 
+def edge_features_compact(last: torch.Tensor, edges, radius: float, domain: Domain) -> torch.Tensor:
+    """(E, dim + 1) edge features of an EdgeList (torchsph.surrogate.graph), as ``edge_features``:
+    (x_i - x_j) / R and its norm for edge j -> i, zero on unused entries."""
+    dr = domain.displacement(last[edges.receivers] - last[edges.senders]) / radius
+    dr = dr * edges.mask[:, None]
+    return torch.cat([dr, torch.linalg.vector_norm(dr, dim=-1, keepdim=True)], -1)
+
+
 def target_acceleration(pos3: torch.Tensor, norm: Normalization, domain: Domain) -> torch.Tensor:
     """Normalised acceleration (N, dim) from three consecutive frames (N, 3, dim)."""
     v = velocities(pos3, domain)
@@ -123,5 +131,5 @@ def random_walk_noise(pos: torch.Tensor, particle_type: torch.Tensor, input_seq_
     return pos_noise * (~kinematic_mask(particle_type))[:, None, None].to(pos.dtype)
 
 
-__all__ = ["Normalization", "domain_of", "velocities", "node_features", "num_node_features", "edge_features",
+__all__ = ["Normalization", "domain_of", "velocities", "node_features", "num_node_features", "edge_features", "edge_features_compact",
            "target_acceleration", "integrate", "random_walk_noise"]

@@ -11,6 +11,13 @@ Aggregating messages to receivers is then a masked sum over a row (no scatter, n
 every shape is fixed by the capacity, so building and using a graph needs no host synchronisation
 (only ``allocate``, which sizes the capacity, syncs once).
 
+``layout="compact"`` adds the same edges as a flat list at a fixed edge capacity E (``EdgeList``):
+a dense row holds K + 1 slots for the largest neighbour count, so in a liquid at rest more than
+half of them are empty (5,570 particles: 17 slots a row, 7.9 edges a row), and an edge MLP over
+the dense rows spends that share on nothing. The list keeps the dense rows' order (receivers
+ascending), E = ``edge_safety`` x the count at allocation; a count above E is an overflow like
+the others (the edges past E are dropped and the graph reports it).
+
 B graphs are searched at once: graph b is shifted by b W along the first non-periodic axis, with
 W = 2 L + 2 R (L the box length there), far beyond the cut-off, and any pair from different graphs
 is masked in addition, so particles that drift out of the box never connect graphs. Where every
@@ -29,10 +36,20 @@ from .profiling import stage
 
 
 @dataclass(frozen=True)
+class EdgeList:
+    """The edges of a Graph as a flat list of fixed capacity E: edge k goes from ``senders[k]`` to
+    ``receivers[k]`` where ``mask[k]``; unused entries (mask False) point from 0 to 0."""
+    senders: torch.Tensor  # (E,) int64
+    receivers: torch.Tensor  # (E,) int64, ascending over the used entries
+    mask: torch.Tensor  # (E,) bool
+
+
+@dataclass(frozen=True)
 class Graph:
     senders: torch.Tensor
     mask: torch.Tensor
     overflow: torch.Tensor
+    edges: EdgeList | None = None  # the compact layout (RadiusGraph layout="compact"), else None
 
     @property
     def num_nodes(self) -> int:
@@ -55,8 +72,15 @@ class RadiusGraph:
     """Builds ``Graph``s of radius ``radius`` over ``domain`` with one neighbour backend
     ("torch", "cpp", "cuda"; see torchsph.neighbors), keeping the capacities between calls."""
 
-    def __init__(self, domain: Domain, radius: float, backend: str = "torch", safety: float = 1.5):
+    def __init__(self, domain: Domain, radius: float, backend: str = "torch", safety: float = 1.5,
+                 layout: str = "dense", edge_safety: float = 1.25):
+        if layout not in LAYOUTS:
+            raise ValueError(f"graph.layout={layout!r}; choose {' or '.join(LAYOUTS)}")
+        if not edge_safety >= 1.0:
+            raise ValueError(f"graph.edge_safety must be at least 1, got {edge_safety}")
         self.domain, self.radius, self.backend, self.safety = domain, float(radius), backend, float(safety)
+        self.layout, self.edge_safety = layout, float(edge_safety)
+        self._edge_capacity: dict[int, int] = {}  # per key (as the searches): the compact list's E
         self._searches: dict[int, NeighborSearch] = {}
         self._nbrs: dict[int, NeighborList] = {}
         self.axis = next((a for a, p in enumerate(domain.periodic) if not p), None)
@@ -104,11 +128,19 @@ class RadiusGraph:
             new = self._nbrs[key]
             self._nbrs[key] = replace(new, max_neighbors=max(new.max_neighbors, 2 * old.max_neighbors),
                                       cell_capacity=max(new.cell_capacity, old.cell_capacity))
+        if key in self._edge_capacity:  # the edge count moves little: 1.5x, not the rows' doubling
+            self._edge_capacity[key] = -(-int(1.5 * self._edge_capacity[key]) // 256) * 256
 
     def enlarge(self, factor: int = 2) -> None:
         """Multiply every kept capacity by ``factor`` (after an overflow at unknown positions)."""
         for k, n in self._nbrs.items():
             self._nbrs[k] = replace(n, max_neighbors=factor * n.max_neighbors, cell_capacity=factor * n.cell_capacity)
+        for k in self._edge_capacity:
+            self._edge_capacity[k] = -(-int(0.75 * factor * self._edge_capacity[k]) // 256) * 256
+
+    def edge_capacity(self, B: int) -> int | None:
+        """E of the compact list for B graphs (None before the first build or in the dense layout)."""
+        return self._edge_capacity.get(B if self.axis is not None else 1)
 
     # -- building ---------------------------------------------------------------------------
     def __call__(self, pos: torch.Tensor, valid: torch.Tensor | None = None) -> Graph:
@@ -140,7 +172,14 @@ class RadiusGraph:
         if valid is not None:
             v = valid.reshape(M)
             mask = mask & v[:, None] & v[j]
-        return Graph(torch.where(mask, j, rows[:, None]), mask, overflow)
+        senders = torch.where(mask, j, rows[:, None])
+        if self.layout == "dense":
+            return Graph(senders, mask, overflow)
+        if key not in self._edge_capacity:  # sized once, from the first graph (one host sync)
+            count = int(mask.sum())
+            self._edge_capacity[key] = max(256, -(-int(self.edge_safety * count) // 256) * 256)
+        edges, too_many = compact_edges(senders, mask, self._edge_capacity[key])
+        return Graph(senders, mask, overflow | too_many, edges)
 
     def _rows(self, search: NeighborSearch, flat: torch.Tensor, cap: NeighborList):
         """Rows (M, K + 1) in the original numbering, self first; sentinel M in empty slots."""
@@ -152,6 +191,24 @@ class RadiusGraph:
         rows = torch.empty_like(rows_sorted)
         rows[order] = rows_sorted
         return rows, nl.overflow
+
+
+def compact_edges(senders: torch.Tensor, mask: torch.Tensor, capacity: int) -> tuple[EdgeList, torch.Tensor]:
+    """The edges of dense rows ``senders``/``mask`` (M, S) as an EdgeList of ``capacity`` entries in
+    row order, and whether they did not fit (a bool device tensor); no host synchronisation."""
+    M, S = senders.shape
+    flat = mask.reshape(-1)
+    place = torch.cumsum(flat, 0) - 1  # the list entry of every used slot
+    keep = flat & (place < capacity)
+    slot = torch.full((capacity + 1,), M * S, dtype=torch.int64, device=senders.device)
+    # every kept slot to its entry; the others all to the spare entry ``capacity``, dropped after
+    slot.scatter_(0, torch.where(keep, place, capacity), torch.arange(M * S, device=senders.device))
+    slot = slot[:capacity]
+    used = slot < M * S
+    slot = torch.where(used, slot, 0)
+    receivers = torch.where(used, slot // S, 0)
+    send = torch.where(used, senders.reshape(-1)[slot], 0)
+    return EdgeList(send, receivers, used), place[-1] >= capacity
 
 
 def brute_force_edges(pos: torch.Tensor, radius: float, domain: Domain, valid: torch.Tensor | None = None) -> list[set[int]]:
@@ -170,4 +227,6 @@ def brute_force_edges(pos: torch.Tensor, radius: float, domain: Domain, valid: t
     return out
 
 
-__all__ = ["Graph", "RadiusGraph", "default_backend", "brute_force_edges"]
+LAYOUTS = ("dense", "compact")
+
+__all__ = ["Graph", "EdgeList", "LAYOUTS", "compact_edges", "RadiusGraph", "default_backend", "brute_force_edges"]

@@ -87,22 +87,27 @@ class GNS(nn.Module):
         self.decoder = mlp(L, L, dim, H, False)
 
     def forward(self, nodes: torch.Tensor, edges: torch.Tensor, particle_type: torch.Tensor,
-                senders: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """nodes (M, F), edges (M, K, G), particle_type (M,), senders/mask (M, K) -> (M, dim)."""
+                senders: torch.Tensor, mask: torch.Tensor, receivers: torch.Tensor | None = None) -> torch.Tensor:
+        """nodes (M, F), particle_type (M,) -> (M, dim); the edges in one of two layouts
+        (torchsph.surrogate.graph): dense rows, edges (M, K, G) with senders/mask (M, K), or a
+        flat list, edges (E, G) with senders/receivers/mask (E,). Both give the same sums."""
         h = self.node_encoder(torch.cat([nodes, self.embedding(particle_type + 1)], -1))
         m = mask[..., None].to(h.dtype)
         e = self.edge_encoder(edges)
         L = h.shape[-1]
         for edge_mlp, node_mlp in zip(self.edge_updates, self.node_updates):
             # edge_mlp([h_j, h_i, e_ij]): its first layer W [h_j, h_i, e] + b is applied blockwise,
-            # W_s h and W_r h per node (M rows) before the gather, instead of on M K concatenations
+            # W_s h and W_r h per node (M rows) before the gather, instead of on every edge's concatenation
             first = edge_mlp[0]
             W = first.weight
-            x = (nn.functional.linear(h, W[:, :L])[senders] + nn.functional.linear(h, W[:, L:2 * L])[:, None, :]
-                 + nn.functional.linear(e, W[:, 2 * L:], first.bias))
+            hs, hr = nn.functional.linear(h, W[:, :L]), nn.functional.linear(h, W[:, L:2 * L])
+            x = hs[senders] + (hr[:, None, :] if receivers is None else hr[receivers]) \
+                + nn.functional.linear(e, W[:, 2 * L:], first.bias)
             de = edge_mlp[1:](x)
             e = e + de
-            h = h + node_mlp(torch.cat([h, ((de if self.aggregate_delta else e) * m).sum(1)], -1))
+            msg = (de if self.aggregate_delta else e) * m
+            agg = msg.sum(1) if receivers is None else h.new_zeros(h.shape).index_add_(0, receivers, msg)
+            h = h + node_mlp(torch.cat([h, agg], -1))
         return self.decoder(h)
 
     def num_parameters(self) -> int:

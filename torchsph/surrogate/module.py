@@ -107,7 +107,8 @@ class GNSModule(pl.LightningModule):
         self.info = load_info(dataset)
         fingerprint = fingerprint or self.info.fingerprint()
         self.save_hyperparameters({"model": model, "train": train, "optim": optim, "eval": eval, "graph": graph,
-                                   "dataset": str(dataset), "fingerprint": fingerprint, "compile": bool(compile)})
+                                   "dataset": str(dataset), "fingerprint": fingerprint,
+                                   "compile": compile if isinstance(compile, str) else bool(compile)})
         self.model_cfg = GNSConfig(**model)
         self.I = self.model_cfg.input_seq_length
         noise = train.get("noise_std")
@@ -128,10 +129,12 @@ class GNSModule(pl.LightningModule):
         if self._sim is None or self._sim.norm.acc_std.device != device:
             g = self.hparams.graph
             backend = default_backend(device) if g.get("backend", "auto") == "auto" else g["backend"]
-            graph = RadiusGraph(self.domain, self.info.radius, backend, float(g.get("safety", 2.0)))
+            graph = RadiusGraph(self.domain, self.info.radius, backend, float(g.get("safety", 2.0)),
+                                g.get("layout", "dense"), float(g.get("edge_safety", 1.25)))
             fn = self.model
-            if self.hparams.compile:
-                fn = torch.compile(self.model, dynamic=False)
+            mode = self.hparams.compile
+            if mode:  # True, or a torch.compile mode (trainer.compile)
+                fn = torch.compile(self.model, dynamic=False, **({"mode": mode} if isinstance(mode, str) else {}))
             self._sim = Simulator(fn, self.info, self.norm_cpu.to(device), graph, self.domain, self.I)
         return self._sim
 

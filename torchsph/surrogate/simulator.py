@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 
 from .data import DatasetInfo, kinematic_mask
-from .features import Normalization, edge_features, integrate, node_features
+from .features import Normalization, edge_features, edge_features_compact, integrate, node_features
 from .graph import Graph, RadiusGraph
 
 
@@ -29,8 +29,13 @@ class Simulator:
         last = flat[:, -1]
         g = self.graph(pos[:, :, -1], ptype != -1)
         nodes = node_features(flat, self.norm, self.info, self.domain, self.info.force_fn)
-        edges = edge_features(last, g.senders, g.mask, self.info.radius, self.domain)
-        acc = self.model(nodes, edges, ptype.reshape(B * N), g.senders, g.mask)
+        if g.edges is None:
+            edges = edge_features(last, g.senders, g.mask, self.info.radius, self.domain)
+            acc = self.model(nodes, edges, ptype.reshape(B * N), g.senders, g.mask)
+        else:
+            el = g.edges
+            edges = edge_features_compact(last, el, self.info.radius, self.domain)
+            acc = self.model(nodes, edges, ptype.reshape(B * N), el.senders, el.mask, el.receivers)
         return acc.float(), g
 
     def step(self, pos: torch.Tensor, ptype: torch.Tensor, kinematic_next: torch.Tensor | None = None):

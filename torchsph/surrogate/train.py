@@ -252,7 +252,8 @@ def fit(cfg, callbacks=(), progress: bool | None = None):
     accel = cfg.trainer.accelerator
     on_gpu = accel in ("gpu", "cuda") or (accel == "auto" and torch.cuda.is_available())
     comp = str(cfg.trainer.compile).lower()
-    compile_model = on_gpu if comp == "auto" else comp == "true"
+    compile_model = on_gpu if comp == "auto" else (comp if comp not in ("true", "false") else comp == "true")
+    torch.set_float32_matmul_precision(str(cfg.trainer.matmul_precision))
     pl.seed_everything(cfg.train.seed, workers=True, verbose=False)
     module = GNSModule(model_cfg, OmegaConf.to_container(cfg.train, resolve=True),
                        OmegaConf.to_container(cfg.optim, resolve=True), OmegaConf.to_container(cfg.eval, resolve=True),
