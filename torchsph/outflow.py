@@ -193,13 +193,15 @@ class ExitRecord:
         out[done] = self.pos[done]
         return out
 
-    def apply(self, pos: np.ndarray, vel: np.ndarray, rows=slice(None)) -> None:
-        """Frames (T, n, d) of the particles ``rows`` (an index of this record) patched in place:
-        from its retirement frame on a retired particle sits at its crossing point, at rest."""
+    def apply(self, pos: np.ndarray, vel: np.ndarray, rows=slice(None), first: int = 0) -> None:
+        """Frames (T, n, d) of the particles ``rows`` (an index of this record), frames ``first`` ..
+        ``first`` + T - 1, patched in place: from its retirement frame on a retired particle sits at
+        its crossing point, at rest."""
         frame, where = self.frame[rows], self.pos[rows]
         for j in np.nonzero(frame >= 0)[0]:
-            pos[frame[j]:, j] = where[j]
-            vel[frame[j]:, j] = 0.0
+            k = max(int(frame[j]) - first, 0)
+            pos[k:, j] = where[j]
+            vel[k:, j] = 0.0
 
     @property
     def count(self) -> int:

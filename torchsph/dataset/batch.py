@@ -149,8 +149,9 @@ def groups(layout: Layout, ptype, device, dtype) -> Groups:
 
 def auto_batch_size(n_particles: int, device, pending: int, max_batch: int, num_frames: int = 0, dim: int = 2) -> int:
     """batch_size=auto: on CUDA, as many members as fit in half the free memory at an estimated
-    4 KiB per particle (neighbour list, pair buffers, RK stages) plus the frames the batch keeps on
-    the device ((2 dim + 2) float32 per particle and frame, ``pipeline.FrameBuffer``), at most
+    4 KiB per particle (neighbour list, pair buffers, RK stages) plus (2 dim + 2) float32 per
+    particle and frame of the trajectory (a margin: the frames wait on the device only in the
+    ring of ``stream.WorkFileStream``, a few frames long), at most
     ``max_batch`` and the pending count; on CPUs 1 (a CPU step is compute-bound: batching gains
     nothing there)."""
     dev = torch.device(device)

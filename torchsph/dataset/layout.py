@@ -149,18 +149,41 @@ class TrajectoryWriter:
 
     def write_frames(self, times, pos, vel, rho, p) -> None:
         """Every frame at once: times (T,), pos and vel (T, n, dim), rho and p (T, n)."""
-        T = len(times)
+        self.put(0, self.encode(pos, vel, rho, p))
+        self.series(times, self.max_speeds(vel))
+
+    def encode(self, pos, vel, rho, p) -> dict:
+        """Frames (t, n, ...) of the fields this file holds, as it stores them, without an HDF5 call
+        (threads may encode at once): {name: [one compressed chunk per frame]}, or {name: float32
+        array} uncompressed."""
+        out = {}
         for name, a in zip(FIELDS, (pos, vel, rho, p)):
-            if name not in self.d:
+            if name in self.d:
+                a = np.asarray(a, np.float32)
+                out[name] = a if self.compression is None else [compress_chunk(f, self.compression) for f in a]
+        return out
+
+    def put(self, k0: int, encoded: dict) -> None:
+        """``encode``'s frames into the file as frames k0, k0 + 1, ..."""
+        for name, data in encoded.items():
+            ds = self.d[name]
+            if self.compression is None:
+                ds[k0:k0 + len(data)] = data
                 continue
-            a = np.asarray(a, np.float32)
-            if self.compression is not None:
-                _write_chunks(self.d[name], a, self.compression, None)
-            else:
-                self.d[name][:T] = a
-        self.time[:T] = times
+            zero = (0,) * (ds.ndim - 1)
+            for i, chunk in enumerate(data):
+                ds.id.write_direct_chunk((k0 + i,) + zero, chunk)
+
+    def max_speeds(self, vel) -> np.ndarray:
+        """(t,) float64: the largest fluid speed of each frame of vel (t, n, dim), m/s."""
         speed = np.sqrt((np.asarray(vel[:, self.fluid], np.float64) ** 2).sum(-1))
-        self.max_speed[:T] = speed.max(1) if speed.size else 0.0
+        return speed.max(1) if speed.size else np.zeros(len(vel))
+
+    def series(self, times, max_speed) -> None:
+        """time and max_speed (T,) of frames 0 .. T - 1, the frames written."""
+        T = len(times)
+        self.time[:T] = times
+        self.max_speed[:T] = max_speed
         self.frames = T
 
     def commit(self, retired_frame=None, moments=None, publish: bool = True, **attrs) -> Path:
@@ -212,20 +235,26 @@ def read_positions(path: Path, group: str | None = None) -> tuple[np.ndarray, np
         return g["position"][()], g["particle_type"][()]
 
 
-def _shuffled(a: np.ndarray) -> bytes:
-    """The bytes of ``a`` as HDF5's shuffle filter orders them: byte 0 of every element, then byte 1, ..."""
+def _shuffled(a: np.ndarray) -> np.ndarray:
+    """The bytes of ``a`` as HDF5's shuffle filter orders them (byte 0 of every element, then byte
+    1, ...), as a contiguous uint8 array (numpy copies it without the GIL)."""
     a = np.ascontiguousarray(a)
-    return a.view(np.uint8).reshape(-1, a.dtype.itemsize).T.tobytes()
+    return np.ascontiguousarray(a.view(np.uint8).reshape(-1, a.dtype.itemsize).T)
+
+
+def compress_chunk(frame: np.ndarray, level: int) -> bytes:
+    """One chunk as HDF5's shuffle and gzip filters (at ``level``) write it (zlib releases the GIL)."""
+    import zlib
+
+    return zlib.compress(_shuffled(frame), level)
 
 
 def _write_chunks(ds, a: np.ndarray, compression: int, pool) -> None:
     """Frames ``a`` (T, ...) into ``ds`` (gzip with shuffle, one chunk per frame), the chunks
-    compressed by the thread pool (zlib releases the GIL; None: in this thread) and written as they
-    are: the same bytes h5py's filters would write."""
-    import zlib
-
+    compressed by the thread pool (None: in this thread) and written as they are: the same bytes
+    h5py's filters would write."""
     zero = (0,) * (a.ndim - 1)
-    chunks = (map if pool is None else pool.map)(lambda f: zlib.compress(_shuffled(f), compression), a)
+    chunks = (map if pool is None else pool.map)(lambda f: compress_chunk(f, compression), a)
     for k, data in enumerate(chunks):
         ds.id.write_direct_chunk((k,) + zero, data)
 

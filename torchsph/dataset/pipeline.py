@@ -9,8 +9,10 @@
    the resolved config and the geometry (bounds, periodicity, dx, N) on first use.
 2. The slots of this shard (``slot % dataset.num_shards == dataset.shard``) without a work file
    are built and run in batches of ``dataset.batch_size`` members with equal ``batch_key``; each
-   member's work file is written under a temporary name and renamed at its last frame, so a rerun
-   of the same command after a kill skips the finished ones and recomputes only the rest.
+   member's work file is written under a temporary name while the batch steps (``stream``: frames
+   go to the host in chunks, a writer thread compresses and writes them) and renamed after its
+   last frame, so a rerun of the same command after a kill skips the finished ones and recomputes
+   only the rest.
 3. A batch never restarts. A member that fails (NaN, density out of bounds, fluid through a
    "stop" side of its box, more than ``run.max_retired_fraction`` of its fluid retired) is frozen
    on the device in the step where it fails (torchsph.outflow.Groups); its batch mates go on from
@@ -48,7 +50,6 @@ from .batch import auto_batch_size, batch_key, combine, groups
 from .config import config_hash, corners, seed_of, slots
 from .generate import Member, SolverCache, make_member, simulate
 from .merge import merge
-from .stats import moments
 from .validate import validate_dataset
 
 
@@ -161,37 +162,45 @@ def failed_seeds(root: Path, slot: int) -> list[dict]:
 
 def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: SolverCache | None = None) -> list:
     """Simulate ``members`` as one system and commit one work file per member that finishes;
-    returns [(member, reason)] of the members that failed (frozen; their work files dropped)."""
+    returns [(member, reason)] of the members that failed (frozen; their work files dropped).
+    The files are written while the batch steps (``stream.WorkFileStream``)."""
+    from .stream import MemberFile, WorkFileStream
+
     t_batch = time.perf_counter()
     ds = cfg.dataset
     h = members[0].scene.h
     scene, lay = combine([m.scene for m in members], h)
     B = len(members)
-    pool = _writer_pool()
-    writers = []
     device = str(cfg.device)
     dev_name = torch.cuda.get_device_name(torch.device(device)) if device.startswith("cuda") else \
         f"cpu ({torch.get_num_threads()} threads)"
-    for j, m in enumerate(members):
-        ptype = m.scene.state.ptype.numpy()[m.keep]
-        attrs = {"slot": m.slot, "split": m.split, "index": m.index, "seed": m.seed,
-                 "params": json.dumps(m.params, default=float), "batch_size": B, "device": dev_name,
-                 "config_hash": plan.hash,
-                 "replaced_seeds": json.dumps([f["seed"] for f in failed_seeds(plan.root, m.slot)])}
-        writers.append(layout.TrajectoryWriter(layout.work_path(plan.root, m.slot), ds.num_frames, ptype,
-                                               m.scene.dim, attrs, compression=ds.compression,
-                                               fields=list(ds.fields or [])))
     ptype0 = scene.state.ptype.numpy()
     grp = groups(lay, ptype0, cfg.device, getattr(torch, cfg.dtype))
-    member_of = np.concatenate([np.full(c, k) for k, c in enumerate(lay.counts)])
     exits = None
     if scene.domain.any_retire:
+        member_of = np.concatenate([np.full(c, k) for k, c in enumerate(lay.counts)])
         lo = np.array([b[0] for b in lay.boxes])[member_of]
         hi = np.array([b[1] for b in lay.boxes])[member_of]
         exits = ExitRecord.for_system(scene.state.n, lo, hi, scene.domain, park_distance(scene.domain, 0.0))
+    files = []
+    try:
+        for j, m in enumerate(members):
+            ptype = m.scene.state.ptype.numpy()[m.keep]
+            attrs = {"slot": m.slot, "split": m.split, "index": m.index, "seed": m.seed,
+                     "params": json.dumps(m.params, default=float), "batch_size": B, "device": dev_name,
+                     "config_hash": plan.hash,
+                     "replaced_seeds": json.dumps([f["seed"] for f in failed_seeds(plan.root, m.slot)])}
+            w = layout.TrajectoryWriter(layout.work_path(plan.root, m.slot), ds.num_frames, ptype, m.scene.dim, attrs,
+                                        compression=ds.compression, fields=list(ds.fields or []))
+            files.append(MemberFile(w, lay.slice(j), lay.offsets[j], m.shift, m.keep, ptype))
+        stream = WorkFileStream(files, scene.state.n, scene.dim, ds.num_frames, cfg.device, getattr(torch, cfg.dtype),
+                                exits=exits, bounds=plan.info["bounds"], periodic=plan.info["periodic_boundary_conditions"])
+    except BaseException:
+        for f in files:
+            f.writer.abort()
+        raise
     live = [True] * B
     failed: list = []
-    frames = FrameBuffer(scene.state.n, scene.dim, ds.num_frames, torch.device(cfg.device), getattr(torch, cfg.dtype))
 
     def on_frame(k, t, s):
         ptype = s.ptype.cpu().numpy()  # the only per-frame copy to the host: types tell frozen and retired
@@ -199,15 +208,15 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
             new = exits.newly_retired(ptype)
             if new.any():
                 exits.record(k, t, new, s.pos[torch.as_tensor(np.nonzero(new)[0], device=s.pos.device)].cpu().numpy())
-        frames.store(k, t, s)
         for j, m in enumerate(members):
             if not live[j]:
                 continue
             code = frozen_flags(ptype[lay.slice(j)])
             if code:
                 live[j] = False
-                writers[j].abort()
+                stream.abort(j)
                 failed.append((m, f"frozen in a batch of {B} by frame {k} (t = {t:.4g} s): {flag_names(code)}"))
+        stream.store(k, t, s)
         return any(live)
 
     bar = None
@@ -219,87 +228,25 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
         res = simulate(cfg, scene, ds.num_frames, ds.frame_dt, on_frame, progress=lambda k: bar.update(1),
                        groups=grp, cache=cache, groups_key=(tuple(lay.counts), tuple(map(tuple, np.array(
                            [np.concatenate(b) for b in lay.boxes]).round(9)))))
-        t_commit = time.perf_counter()
-        bounds_, periodic = plan.info["bounds"], plan.info["periodic_boundary_conditions"]
-        spent = {"copy": 0.0, "prepare": 0.0, "write": 0.0, "close": 0.0}
-
-        def commit(j):  # one member's work file, in a thread of the pool, which also compresses its chunks
-            # (the D2H copy, zlib and fsync release the GIL)
-            m, w = members[j], writers[j]
-            t0 = time.perf_counter()
-            sl, keep = lay.slice(j), m.keep
-            times, pos, vel, rho, p = frames.member(sl)
-            t1 = time.perf_counter()
-            if exits is not None:
-                exits.apply(pos, vel, sl)
-            pos = np.ascontiguousarray((pos - lay.offsets[j] + m.shift).astype(np.float32)[:, keep])
-            mom = moments(pos, m.scene.state.ptype.numpy()[keep], bounds_, periodic)  # of the stored float32 positions
-            t2 = time.perf_counter()
-            w.write_frames(times, pos, vel[:, keep], rho[:, keep], p[:, keep])
-            t3 = time.perf_counter()
-            rf = exits.frame[sl][keep] if exits is not None else np.full(m.n_written, -1)
-            w.commit(steps=res.steps, wall_s=res.wall_s, particles_simulated=res.particles, retired_frame=rf,
-                     moments=mom)
-            return t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3
-
-        for dt_ in pool.map(commit, [j for j in range(B) if live[j]]):
-            for key, v in zip(spent, dt_):
-                spent[key] += v
+        stream.finish(steps=res.steps, wall_s=res.wall_s, particles_simulated=res.particles)
     except BaseException:
-        for j, w in enumerate(writers):
-            if live[j]:
-                w.abort()
+        stream.cancel()
         raise
     finally:
         if bar is not None:
             bar.close()
     n_ret = exits.count if exits is not None else 0
+    sp, tail = stream.spent, stream.tail
     log(f"{label}: {B} member(s), {res.particles:,} particles, {res.steps:,} steps in {res.wall_s:.1f} s "
-        f"({res.particles * res.steps / max(res.wall_s, 1e-9):.3g} particle-steps/s), "
-        f"{B - len(failed)} work file(s) written in {time.perf_counter() - t_commit:.1f} s "
-        f"({', '.join(f'{k} {v:.1f}' for k, v in spent.items())} thread-s), "
+        f"({res.particles * res.steps / max(res.wall_s, 1e-9):.3g} particle-steps/s; frames to the host "
+        f"{sp['copy']:.2f} s of it), {B - len(failed)} work file(s) written in {tail['all']:.1f} s after stepping "
+        f"(last frames {tail.get('last_frames', 0.0):.1f}, moments {tail.get('moments', 0.0):.1f}, "
+        f"close {tail.get('close', 0.0):.1f}, fsync {tail.get('fsync', 0.0):.1f} s; while stepping "
+        f"{sp['prepare'] + sp['compress'] + sp['write'] + sp['sync']:.1f} thread-s: prepare {sp['prepare']:.1f}, "
+        f"compress {sp['compress']:.1f}, write {sp['write']:.1f}, sync {sp['sync']:.1f}), "
         f"{time.perf_counter() - t_batch:.1f} s in all"
         + (f"; {len(failed)} failed" if failed else "") + (f"; {n_ret} particle(s) retired" if n_ret else ""))
     return failed
-
-
-_POOL = None
-
-
-def _writer_pool():
-    """The thread pool that writes a batch's work files, one member a thread (one pool per process,
-    ``stats.default_workers`` threads)."""
-    global _POOL
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        from .stats import default_workers
-
-        _POOL = ThreadPoolExecutor(default_workers())
-    return _POOL
-
-
-class FrameBuffer:
-    """Every frame of a batch kept on its device until the run ends (position, velocity, density,
-    pressure, in original particle order): the host copies each member's frames once, at its
-    commit, instead of the whole system at every frame."""
-
-    def __init__(self, n: int, dim: int, num_frames: int, device, dtype):
-        self.dim = dim
-        self.data = torch.empty((num_frames, n, 2 * dim + 2), dtype=dtype, device=device)
-        self.times = np.zeros(num_frames)
-        self.count = 0
-
-    def store(self, k: int, t: float, s) -> None:
-        self.data[k] = torch.cat([s.pos, s.vel, s.rho[:, None], s.p[:, None]], 1)
-        self.times[k] = t
-        self.count = k + 1
-
-    def member(self, sl: slice):
-        """(times (T,), pos, vel (T, n, dim) float64/float32, rho, p (T, n)) of particles ``sl``."""
-        a = self.data[:self.count, sl].cpu().numpy()
-        d = self.dim
-        return self.times[:self.count], a[..., :d].astype(np.float64), a[..., d:2 * d], a[..., 2 * d], a[..., 2 * d + 1]
 
 
 def run_members(cfg, plan: Plan, members: list[Member], B: int, cache: SolverCache) -> None:
