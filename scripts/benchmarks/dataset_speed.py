@@ -16,7 +16,10 @@ reports
   particle_steps_per_s   = particles (all members, walls included) x steps / wall
   trajectories_per_hour  = 3600 x members / (steps_per_trajectory x wall / steps)
 ``--full`` then generates the recipe's whole dataset (100 trajectories, 401 frames) into a new
-folder ``OUT/full/<date_time>`` with ``dataset.batch_size=--full-batch`` (default auto) and records its wall time.
+folder ``OUT/full/<date_time>`` with ``dataset.batch_size=--full-batch`` (default auto) and records its wall time
+and phases: stepping (host_copy: the stepping loop's frame copies to the host, inside it), the work
+files' time after stepping (write: last frames, moments, close, fsync), the thread-seconds of
+writing hidden behind stepping (hidden_*), merge and check.
 
 Results are written after every case into OUT/dataset_speed.json (a list of records with the
 device name, torch version and date) and OUT/dataset_speed.md (a table); progress is printed as
@@ -151,12 +154,18 @@ def time_joblib(overrides: list[str], jobs: int, steps: int, warmup: int) -> dic
 
 PHASES = {  # the generator's log lines (torchsph.dataset.pipeline.log) -> record keys (s)
     "stepping_s": r"steps in ([0-9.]+) s \(",
-    "write_s": r"work file\(s\) written in ([0-9.]+) s",
-    "batch_s": r"thread-s\), ([0-9.]+) s in all",
-    "write_copy_thread_s": r"\(copy ([0-9.]+), prepare",
-    "write_prepare_thread_s": r"prepare ([0-9.]+), write",
-    "write_compress_thread_s": r", write ([0-9.]+), close",
-    "write_close_thread_s": r"close ([0-9.]+) thread-s",
+    "host_copy_s": r"frames to the host ([0-9.]+) s of it",
+    "write_s": r"work file\(s\) written in ([0-9.]+) s after stepping",
+    "write_last_frames_s": r"\(last frames ([0-9.]+),",
+    "write_moments_s": r", moments ([0-9.]+),",
+    "write_close_s": r", close ([0-9.]+),",
+    "write_fsync_s": r", fsync ([0-9.]+) s;",
+    "hidden_thread_s": r"while stepping ([0-9.]+) thread-s",
+    "hidden_prepare_thread_s": r"thread-s: prepare ([0-9.]+),",
+    "hidden_compress_thread_s": r", compress ([0-9.]+),",
+    "hidden_write_thread_s": r", write ([0-9.]+), sync",
+    "hidden_sync_thread_s": r", sync ([0-9.]+)\)",
+    "batch_s": r"\), ([0-9.]+) s in all",
     "job_s": r"this job: \d+ trajectories in ([0-9.]+) s",
     "merge_s": r"merge: ([0-9.]+) s",
 }
@@ -243,8 +252,9 @@ def write(out: Path, records: list[dict], header: dict) -> None:
                          f"{r['replaced_seeds']} seeds replaced, {r.get('retired_particles', '?')} particles retired) "
                          f"| {r['members']} | {r['particles']:,} each | {r['steps_total']:,} (all) | | | | "
                          f"{r['trajectories_per_hour']:.3g} (wall {r['wall_s']:.0f} s to a checked dataset) | |")
-            split = ", ".join(f"{k[:-2]} {r[k]:.1f} s" for k in ("stepping_s", "write_s", "batch_s", "job_s", "merge_s",
-                                                                  "check_s") if k in r)
+            split = ", ".join(f"{k[:-2].replace('_', ' ')} {r[k]:.1f} s" for k in (
+                "stepping_s", "host_copy_s", "write_s", "write_last_frames_s", "write_moments_s", "write_close_s",
+                "write_fsync_s", "hidden_thread_s", "batch_s", "job_s", "merge_s", "check_s") if k in r)
             if split:
                 lines.append(f"| &nbsp; phases of {r['case']} | | | | | | | {split} | |")
             continue

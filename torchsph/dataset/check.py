@@ -12,14 +12,16 @@ read at all gives 2):
   * the statistics recomputed from the positions (``torchsph.dataset.stats``) agree with the
     metadata's vel/acc mean and std (each trajectory read once, in parallel processes, also for
     the finite-position check).
-It then draws ``check.png`` (``--png PATH`` to put it elsewhere, ``--no-png`` to skip): up to three
-training trajectories at four times, and histograms of the normalised velocities and accelerations.
+It draws ``check.png`` meanwhile, in one more process (``--png PATH`` to put it elsewhere,
+``--no-png`` to skip; written only for a valid dataset): up to three training trajectories at four
+times, and histograms of the normalised velocities and accelerations.
 Exit status 0 on a valid dataset, with one summary line.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 from pathlib import Path
@@ -61,25 +63,45 @@ def _inspect(args):
     return moments(pos, pt, bounds=bounds, periodic=periodic)
 
 
-def inspect_all(items: list, bounds, periodic, workers: int = 1) -> list:
+def _picture(args) -> Path:
+    root, result, png = args
+    return draw(root, result, png)
+
+
+def inspect_all(items: list, bounds, periodic, workers: int = 1, picture=None) -> list:
     """The moments of every trajectory, each read once (in ``workers`` processes); a trajectory
-    with a NaN or infinite position is a DatasetInvalid naming it."""
+    with a NaN or infinite position is a DatasetInvalid naming it. ``picture``: the arguments of
+    ``draw`` (root, result, png), drawn meanwhile in one more process of the pool (an error of the
+    drawing is raised only for data found valid)."""
     jobs = [(it, bounds, periodic) for it in items]
+    drawn = None
     if workers > 1 and len(items) > 1:
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(min(workers, len(items))) as ex:
+        with ProcessPoolExecutor(min(workers, len(items) + (picture is not None))) as ex:
+            drawn = ex.submit(_picture, picture) if picture is not None else None
             out = list(ex.map(_inspect, jobs))
-    else:
-        out = [_inspect(j) for j in jobs]
-    for (path, g), mom in zip(items, out):
-        if mom is None:
-            raise DatasetInvalid(f"{path.name}/{g}: position holds NaN or infinite values")
+            _raise_invalid(items, out)
+            if drawn is not None:
+                drawn.result()
+        return out
+    out = [_inspect(j) for j in jobs]
+    _raise_invalid(items, out)
+    if picture is not None:
+        _picture(picture)
     return out
 
 
-def check_dataset(root: Path) -> dict:
-    """Every check of the module docstring; returns a summary dict, raises DatasetInvalid."""
+def _raise_invalid(items, out) -> None:
+    for (path, g), mom in zip(items, out):
+        if mom is None:
+            raise DatasetInvalid(f"{path.name}/{g}: position holds NaN or infinite values")
+
+
+def check_dataset(root: Path, png: Path | None = None) -> dict:
+    """Every check of the module docstring; returns a summary dict, raises DatasetInvalid.
+    ``png``: draw the picture there (``draw``, while the trajectories are inspected; written only
+    for a valid dataset)."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"{root} is not a folder")
@@ -164,14 +186,24 @@ def check_dataset(root: Path) -> dict:
     if "train" not in summary:
         raise DatasetInvalid("no training trajectories")
 
-    found = combine(inspect_all(items, meta["bounds"], meta["periodic_boundary_conditions"], default_workers()))
-    diff = compare(found, meta)
-    if diff:
-        raise DatasetInvalid(diff)
+    tmp = None if png is None else Path(png).with_name(f"{Path(png).stem}.tmp-{os.getpid()}{Path(png).suffix}")
+    picture = None if png is None else (root, {"meta": meta, "splits": summary, "items": items}, tmp)
+    try:
+        found = combine(inspect_all(items, meta["bounds"], meta["periodic_boundary_conditions"], default_workers(),
+                                    picture=picture))
+        diff = compare(found, meta)
+        if diff:
+            raise DatasetInvalid(diff)
+        if tmp is not None:
+            os.replace(tmp, png)
+    finally:
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
     n_traj = sum(n for n, _ in summary.values())
     replaced = meta.get("replaced_seeds", [])
     return {"meta": meta, "splits": summary, "items": items, "stats": found, "retired": retired,
-            "replaced": len(replaced), "replaced_fraction": len(replaced) / max(n_traj + len(replaced), 1)}
+            "replaced": len(replaced), "replaced_fraction": len(replaced) / max(n_traj + len(replaced), 1),
+            "png": png}
 
 
 def draw(root: Path, result: dict, png: Path) -> Path:
@@ -220,7 +252,8 @@ def draw(root: Path, result: dict, png: Path) -> Path:
             ax.tick_params(labelsize=6)
     fig.suptitle(f"{root.name}: {', '.join(f'{s} {n} x {T} frames' for s, (n, T) in result['splits'].items())}",
                  fontsize=9)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.04, right=0.99, bottom=0.04, top=1 - 0.35 / fig.get_figheight(), wspace=0.25,
+                        hspace=0.35)  # fixed margins: a tight layout costs seconds of text measurement
     fig.savefig(png, dpi=90)
     plt.close(fig)
     return png
@@ -233,7 +266,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-png", action="store_true", help="draw no picture")
     args = ap.parse_args(argv)
     try:
-        res = check_dataset(args.dir)
+        res = check_dataset(args.dir, png=None if args.no_png else args.png or args.dir / "check.png")
     except DatasetInvalid as err:
         print(f"torchsph.dataset.check: invalid: {err}", file=sys.stderr)
         return 1
@@ -241,9 +274,7 @@ def main(argv=None) -> int:
         print(f"torchsph.dataset.check: error: {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}",
               file=sys.stderr)
         return 2
-    png = None
-    if not args.no_png:
-        png = draw(args.dir, res, args.png or args.dir / "check.png")
+    png = res["png"]
     splits = ", ".join(f"{s} {n} x {T} frames" for s, (n, T) in res["splits"].items())
     print(f"torchsph.dataset.check: ok: {args.dir} ({splits}, {res['meta']['num_particles_max']} particles; "
           f"{res['replaced']} seed(s) replaced, {100 * res['replaced_fraction']:.1f} % of those drawn; "

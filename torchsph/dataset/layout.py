@@ -176,8 +176,7 @@ class TrajectoryWriter:
 
     def max_speeds(self, vel) -> np.ndarray:
         """(t,) float64: the largest fluid speed of each frame of vel (t, n, dim), m/s."""
-        speed = np.sqrt((np.asarray(vel[:, self.fluid], np.float64) ** 2).sum(-1))
-        return speed.max(1) if speed.size else np.zeros(len(vel))
+        return max_speed(vel[:, self.fluid])
 
     def series(self, times, max_speed) -> None:
         """time and max_speed (T,) of frames 0 .. T - 1, the frames written."""
@@ -233,6 +232,12 @@ def read_positions(path: Path, group: str | None = None) -> tuple[np.ndarray, np
     with h5py.File(path, "r") as f:
         g = f if group is None else f[group]
         return g["position"][()], g["particle_type"][()]
+
+
+def max_speed(vel_fluid) -> np.ndarray:
+    """(t,) float64: the largest speed (m/s) of each frame of fluid velocities (t, n_fluid, dim)."""
+    speed = np.sqrt((np.asarray(vel_fluid, np.float64) ** 2).sum(-1))
+    return speed.max(1) if speed.size else np.zeros(len(vel_fluid))
 
 
 def _shuffled(a: np.ndarray) -> np.ndarray:

@@ -78,6 +78,8 @@ class WorkFileStream:
         self.dropped = [False] * len(members)  # in the writer: files aborted
         self.positions = [np.empty((num_frames, int(m.keep.sum()), dim), np.float32) for m in members]
         self.speeds = [np.zeros(num_frames) for _ in members]
+        # each member's written particles (indices in its rows) and, among them, its fluid ones
+        self.written = [(np.flatnonzero(m.keep), np.asarray(m.ptype) == 0) for m in members]
         self.fds = [os.open(m.writer.tmp, os.O_RDONLY) for m in members]
         self._exit_count, self._exit_snapshot = -1, None
         self.tasks: queue.Queue = queue.Queue()
@@ -87,7 +89,8 @@ class WorkFileStream:
         # seconds: the stepping thread's (copy), the writer's and its pool's (thread-s), after stepping (wall)
         self.spent = {"copy": 0.0, "prepare": 0.0, "compress": 0.0, "write": 0.0, "sync": 0.0}
         self.tail = {}
-        self.pool = ThreadPoolExecutor(workers or default_workers(), thread_name_prefix="work-file")
+        # a core is left to the stepping thread
+        self.pool = ThreadPoolExecutor(workers or max(1, default_workers() - 1), thread_name_prefix="work-file")
         self.thread = threading.Thread(target=self._run, name="work-file writer", daemon=True)
         self.thread.start()
 
@@ -158,7 +161,7 @@ class WorkFileStream:
         ready = None
         if self.cuda:
             ready = torch.cuda.Event()
-            ready.record()
+            ready.record(torch.cuda.current_stream(self.ring.device))
         self.tasks.put(("frames", self.sent, n, host, ready, list(self.live), self._exits_now()))
         self.sent = self.count
         self.spent["copy"] += time.perf_counter() - t0
@@ -222,18 +225,17 @@ class WorkFileStream:
         t1 = time.perf_counter()
         m, d = self.members[j], self.dim
         a = block[:, m.rows]
-        pos = a[..., :d].astype(np.float64)
-        vel = a[..., d:2 * d]
+        idx, fluid = self.written[j]
+        pos = np.take(a[..., :d], idx, axis=1).astype(np.float64)
+        vel = np.take(a[..., d:2 * d], idx, axis=1)
         if exits is not None:
-            vel = vel.copy()
-            exits.apply(pos, vel, m.rows, first=k0)
-        pos = np.ascontiguousarray((pos - m.offset + m.shift).astype(np.float32)[:, m.keep])
-        vel = vel[:, m.keep]
-        rho = a[..., 2 * d + self.extra.index("density")][:, m.keep] if "density" in self.extra else None
-        p = a[..., 2 * d + self.extra.index("pressure")][:, m.keep] if "pressure" in self.extra else None
+            exits.apply(pos, vel, m.rows.start + idx, first=k0)
+        pos = (pos - m.offset + m.shift).astype(np.float32)
+        rho = np.take(a[..., 2 * d + self.extra.index("density")], idx, axis=1) if "density" in self.extra else None
+        p = np.take(a[..., 2 * d + self.extra.index("pressure")], idx, axis=1) if "pressure" in self.extra else None
         t = len(pos)
         self.positions[j][k0:k0 + t] = pos
-        self.speeds[j][k0:k0 + t] = m.writer.max_speeds(vel)
+        self.speeds[j][k0:k0 + t] = layout.max_speed(vel[:, fluid])
         t2 = time.perf_counter()
         data = m.writer.encode(pos, vel, rho, p)
         return data, t1 - t0, t2 - t1, time.perf_counter() - t2
