@@ -9,9 +9,11 @@ import torch
 from omegaconf import OmegaConf
 
 from torchsph.app import build_scene, compose
-from torchsph.fused import ENERGY, ENERGY_AV, KGC_CONT, KGC_EIG, TENSILE, THERMO_TERMS, FusedWCSPH, UnsupportedScene, load
+from torchsph.fused import (ENERGY, ENERGY_AV, KGC_CONT, KGC_EIG, MOMENT, SPRAY_AV, TENSILE, THERMO_TERMS, FusedWCSPH,
+                            UnsupportedScene, load)
 from torchsph.runner import Runner
 from torchsph.solver import Solver
+from torchsph.spray import AmbientSpray
 from torchsph.terms import (ArtificialViscosity, Continuity, DensityDiffusion, InternalEnergy, PressureGradient,
                             TensileCorrection)
 
@@ -315,6 +317,49 @@ def test_compiled_fused_step_matches_eager():
     torch.testing.assert_close(b.frame_state().pos, a.frame_state().pos, rtol=0, atol=1e-12)
 
 
+SPRAY_SCENES = {"dam_break_kgc": ["scene.H_over_dx=10"],
+                "dam_break_plain": ["scene.H_over_dx=10", "scene.kernel_correction=false"],
+                "dam_break_3d": ["scene=dam_break_3d", "scene.resolution=3"],
+                "pressure_wave": PW + ["scene.kernel_correction=true"],
+                "periodic": ["scene=taylor_green", "scene.resolution=12"]}
+
+
+@pytest.mark.parametrize("name", list(SPRAY_SCENES))
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+def test_spray_terms_match_pair_path(name, dtype):
+    """AmbientSpray's parts of the interaction pass (its extra viscosity from the sound speeds of
+    a set of marked particles, and the support moment) in every compiled variant of the row code
+    (plain, corrected pressure, energy with corrected continuity; 2D, 3D, a periodic box) against
+    the pair path; the extra viscosity changes dv/dt and nothing else."""
+    ov = SPRAY_SCENES[name]
+    base = build_scene(compose(ov))
+    terms, boundary = base.terms, base.boundary
+    if name == "periodic":  # fused terms, no boundary (Taylor-Green's viscosity and shifting are not fused)
+        terms, boundary = (Continuity(kernel_correction=False), PressureGradient(kernel_correction=False),
+                           ArtificialViscosity(alpha=0.1)), None
+    scene = dataclasses.replace(base, terms=tuple(t for t in terms if not isinstance(t, AmbientSpray))
+                                + (AmbientSpray(rho_ambient=base.rho0, alpha=0.3),), boundary=boundary)
+    pa, fu = _solver(ov, "pairs", dtype, scene=scene), _solver(ov, "fused", dtype, scene=scene)
+    s, nb = _pw_state(pa) if name == "pressure_wave" else _perturbed(pa)
+    fl = s.ptype == 0
+    marked = fl & (torch.rand(s.n, generator=torch.Generator().manual_seed(5)) < 0.2).to(fl.device)
+    s = fu.spray.reset(s, marked, scene.eos)
+    cs = fu.spray.sound_speed_of_pairs(s, marked)
+    t = torch.zeros((), dtype=torch.float64)
+    sa, ra, ma = pa.rhs(s, t, nb, cs, True)
+    sb, rb, mb = fu.rhs(s, t, nb, cs, True)
+    for a, b in ((ra.drho_dt, rb.drho_dt), (ra.dv_dt, rb.dv_dt), (ma, mb)):
+        assert _rel(b[fl], a[fl]) <= TOL[dtype]
+    assert not mb[~fl].any() and float(mb[fl].min()) > 0.2  # a moment of every fluid row, none on walls
+    if ra.de_dt is not None:
+        assert _rel(rb.de_dt[fl], ra.de_dt[fl]) <= TOL[dtype]
+    plain = fu.rhs(s, t, nb)[1]
+    assert _rel(plain.dv_dt, rb.dv_dt) > 1e-4
+    assert torch.equal(plain.drho_dt, rb.drho_dt)
+    assert torch.equal(fu.rhs(s, t, nb, None, True)[1].dv_dt, plain.dv_dt)  # the moment alone changes nothing
+    assert torch.allclose(fu.support_moment(sb, nb)[fl], mb[fl], rtol=0, atol=10 * TOL[dtype])
+
+
 def test_unsupported_scene():
     ov = ["scene=taylor_green", "scene.resolution=12"]  # LaminarViscosity
     with pytest.raises(UnsupportedScene, match="LaminarViscosity"):
@@ -361,7 +406,11 @@ def test_bad_inputs_raise():
     args = (s.pos, s.vel, s.rho, s.p, s.cs, s.m, s.ptype, nb.idx, list(f.box), list(f.periodic), f.kernel, f.h)
     rest = (0.0, 0.0, 0.01, 0.0, 0.0, 0.0, [0.0, 0.0])
     with pytest.raises(RuntimeError, match="flag bits"):
-        ops.wcsph_rates(*args, f.flags | 16384, *rest)
+        ops.wcsph_rates(*args, f.flags | 2 * MOMENT, *rest)
+    with pytest.raises(RuntimeError, match="cs_spray"):  # the spray viscosity without its sound speeds
+        ops.wcsph_rates(*args, f.flags | SPRAY_AV, *rest)
+    with pytest.raises(RuntimeError, match="cs_spray"):
+        ops.wcsph_rates(*args, f.flags | SPRAY_AV, *rest, cs_spray=s.cs[:-1], alpha_spray=0.3)
     with pytest.raises(RuntimeError, match="tc_w_dp"):
         ops.wcsph_rates(*args, TENSILE, *rest, 0.2, 4, 0.0)
     with pytest.raises(RuntimeError, match="tc_n"):

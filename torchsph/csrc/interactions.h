@@ -18,6 +18,10 @@
 //   TensileCorrection   dv_i   += -m_j (R_i + R_j) f^n F r_ij, R = epsilon max(-p, 0)/rho^2, f = W/W(dp);
 //                       TENSILE_ENERGY: de_i += 1/2 m_j (R_i + R_j) f^n F v_ij.r_ij
 //   Adami walls         p_w = sum_f W (p_f + rho_f g.r_wf) / sum_f W over fluid neighbours f
+//   spray (torchsph.spray.AmbientSpray, SPRAY_TERMS):
+//     SPRAY_AV          dv_i   += -m_j Pi^s_ij F r_ij, Pi^s_ij = -alpha_spray c^s_ij mu / rho_ij,
+//                       c^s_ij = (cs_spray_i + cs_spray_j) / 2 (mu as above), fluid j only
+//     MOMENT            moment_i = sum_j (m_j/rho_j) (-F) r^2 / D over all j (the support moment)
 // Kernels exactly as torchsph/kernels.py (support 2h, tails within TAIL of the edge zeroed).
 #pragma once
 
@@ -32,21 +36,26 @@ using torchsph_ext::t_sqrt;
 constexpr double kTail = 1e-6;  // torchsph.kernels.TAIL
 constexpr int CONTINUITY = 1, PRESSURE = 2, AV = 4, AV_WALLS = 8, DD = 16, DD_HYDRO = 32, KGC = 64,
               DD_LOCAL = 128, ENERGY = 256, ENERGY_AV = 512, TENSILE = 1024, TENSILE_ENERGY = 2048,
-              KGC_CONT = 4096, KGC_EIG = 8192;
+              KGC_CONT = 4096, KGC_EIG = 8192, SPRAY_AV = 16384, MOMENT = 32768;
 // The internal-energy and artificial-stress terms; the row code has them (TH) only in the
 // instantiations that need them (see Variant), so that a scene without them runs the code it ran
 // before.
 constexpr int THERMO_TERMS = ENERGY | ENERGY_AV | TENSILE | TENSILE_ENERGY;
 constexpr int ENERGY_OUT = ENERGY | ENERGY_AV | TENSILE_ENERGY;  // flags that make de_dt
-constexpr int ALL_FLAGS = 2 * KGC_EIG - 1;
+// The spray model's extra viscosity and support moment; like THERMO_TERMS, only in the
+// instantiations that need them (SP).
+constexpr int SPRAY_TERMS = SPRAY_AV | MOMENT;
+constexpr int ALL_FLAGS = 2 * MOMENT - 1;
 
-// The compiled variants of the row code: <KG, TH, KC> = moment matrix and corrected pressure
-// (KGC), energy and artificial stress (THERMO_TERMS), corrected continuity (KGC_CONT). Four are
-// built: none, KG, TH, and all three (which covers every other combination: inside it each term
-// also checks its flag).
-enum class Variant { kPlain, kKG, kTH, kAll };
+// The compiled variants of the row code: <KG, TH, KC, SP> = moment matrix and corrected pressure
+// (KGC), energy and artificial stress (THERMO_TERMS), corrected continuity (KGC_CONT), the spray
+// terms (SPRAY_TERMS). Seven are built: none, KG, TH, and all of KG, TH, KC (which covers every
+// other combination: inside it each term also checks its flag); with SP: SP alone, KG and SP, and
+// all four. A scene without the spray terms runs the code it ran before they existed.
+enum class Variant { kPlain, kKG, kTH, kAll, kPlainSP, kKGSP, kAllSP };
 constexpr Variant variant_of(int flags) {
-  const bool kg = flags & KGC, th = flags & THERMO_TERMS, kc = flags & KGC_CONT;
+  const bool kg = flags & KGC, th = flags & THERMO_TERMS, kc = flags & KGC_CONT, sp = flags & SPRAY_TERMS;
+  if (sp) return !kg && !th && !kc ? Variant::kPlainSP : kg && !th && !kc ? Variant::kKGSP : Variant::kAllSP;
   return !kg && !th && !kc ? Variant::kPlain : kg && !th && !kc ? Variant::kKG
                                             : !kg && th && !kc ? Variant::kTH : Variant::kAll;
 }
@@ -77,6 +86,7 @@ struct Params {
   T r2_floor;  // 0.01 h^2
   T tc_epsilon, tc_inv_w_dp;  // TensileCorrection epsilon, 1 / W(dp)
   int tc_n;                   // TensileCorrection exponent n
+  T alpha_spray;              // SPRAY_AV: the Monaghan alpha of the spray pairs
   int64_t N, K;
 };
 
@@ -207,9 +217,9 @@ TSPH_HD T kgc_contract(const T (&M)[D][D], const T (&J)[D][D], int flags) {
 // Partial sums of one neighbour row (or of a strided part of it: entries first, first + stride, ...).
 template <typename T, int D>
 struct RowSums {
-  T cont, diff, de, acc[D], acc_p[D], M[D][D], J[D][D];
+  T cont, diff, de, mom, acc[D], acc_p[D], M[D][D], J[D][D];
   TSPH_HD void zero() {
-    cont = diff = de = T(0);
+    cont = diff = de = mom = T(0);
 #pragma unroll
     for (int a = 0; a < D; ++a) {
       acc[a] = acc_p[a] = T(0);
@@ -219,20 +229,23 @@ struct RowSums {
   }
 };
 
-// Rates of particle i, in the variant <KG, TH, KC> (see Variant). KG: the moment matrix and the
+// Rates of particle i, in the variant <KG, TH, KC, SP> (see Variant). KG: the moment matrix and the
 // kernel-gradient-corrected pressure term (flag KGC; Bonet & Lok 1999); TH: the internal-energy and
-// artificial-stress terms (THERMO_TERMS); KC: the corrected continuity (KGC_CONT). With KC (the
-// kAll variant) every corrected term checks its flag; without it, KG means KGC is set.
+// artificial-stress terms (THERMO_TERMS); KC: the corrected continuity (KGC_CONT); SP: the spray
+// terms (SPRAY_TERMS, each checking its flag; cs_spray is read only under SPRAY_AV). With KC (the
+// kAll variants) every corrected term checks its flag; without it, KG means KGC is set.
 // wcsph_row_part adds the row entries first, first + stride, ... to S (stride 1: the whole row,
 // what the CPU build and the one-thread-per-row kernel do); wcsph_row_finish turns complete sums
 // into the rates.
-template <typename T, int D, int KT, bool KG, bool TH, bool KC>
+template <typename T, int D, int KT, bool KG, bool TH, bool KC, bool SP>
 TSPH_HD void wcsph_row_part(int64_t i, int64_t first, int64_t stride, const T* __restrict__ pos,
                             const T* __restrict__ vel, const T* __restrict__ rho, const T* __restrict__ p,
                             const T* __restrict__ cs, const T* __restrict__ m, const int8_t* __restrict__ ptype,
-                            const int64_t* __restrict__ idx, const Params<T>& P, RowSums<T, D>& S) {
+                            const int64_t* __restrict__ idx, const T* __restrict__ cs_spray, const Params<T>& P,
+                            RowSums<T, D>& S) {
   const int flags = P.flags;
   const T rho_i = rho[i], p_i = p[i], cs_i = cs[i];
+  const T css_i = SP && (flags & SPRAY_AV) ? cs_spray[i] : T(0);  // SP: c_i if i is spray, else 0
   const T pi_i = p_i / (rho_i * rho_i);
   // artificial-stress coefficient R_i (Pa m^6/kg^2), TH only
   const T R_i = TH && (flags & TENSILE) ? P.tc_epsilon * (p_i < T(0) ? -p_i : T(0)) / (rho_i * rho_i) : T(0);
@@ -303,6 +316,17 @@ TSPH_HD void wcsph_row_part(int64_t i, int64_t first, int64_t stride, const T* _
       if (!TH || (flags & AV)) coef += m_j * pi_ij * F;
       if (TH && (flags & ENERGY_AV)) ecoef += pi_ij;
     }
+    if (SP && (flags & SPRAY_AV) && fluid_j) {  // the extra viscosity of the pairs with a spray particle
+      const T c_s = T(0.5) * (css_i + cs_spray[j]);
+      if (c_s > T(0)) {
+        T mu = P.h * vr / (r2 + P.eps_h2);
+        mu = mu < T(0) ? mu : T(0);
+        const T rho_ij = T(0.5) * (rho_i + rho_j);
+        const T pi_s = (-P.alpha_spray * c_s * mu) / rho_ij;
+        coef += m_j * pi_s * F;
+      }
+    }
+    if (SP && (flags & MOMENT)) S.mom += -(m_j / rho_j) * F * r2;
     if (TH && (flags & TENSILE)) {
       const T R_j = P.tc_epsilon * (p[j] < T(0) ? -p[j] : T(0)) / (rho_j * rho_j);
       const T q = w * P.tc_inv_w_dp;
@@ -334,40 +358,43 @@ TSPH_HD void wcsph_row_part(int64_t i, int64_t first, int64_t stride, const T* _
   }
 }
 
-template <typename T, int D, bool KG, bool TH, bool KC>
+template <typename T, int D, bool KG, bool TH, bool KC, bool SP>
 TSPH_HD void wcsph_row_finish(int64_t i, RowSums<T, D>& S, const Params<T>& P, T* __restrict__ drho_out,
-                              T* __restrict__ dv_out, T* __restrict__ de_out) {
+                              T* __restrict__ dv_out, T* __restrict__ de_out, T* __restrict__ mom_out) {
   if (KC && (P.flags & KGC_CONT)) S.cont += kgc_contract<T, D>(S.M, S.J, P.flags);
   drho_out[i] = S.cont + P.dd_coef * S.diff;
   if (TH && (P.flags & ENERGY_OUT)) de_out[i] = T(0.5) * S.de;
+  if (SP && (P.flags & MOMENT)) mom_out[i] = S.mom / T(D);
   if (KG && (!KC || (P.flags & KGC))) apply_kgc<T, D>(S.M, S.acc_p, P.flags);
 #pragma unroll
   for (int a = 0; a < D; ++a) dv_out[i * D + a] = S.acc[a] + S.acc_p[a];
 }
 
-template <typename T, int D, bool TH>
+template <typename T, int D, bool TH, bool SP>
 TSPH_HD void wall_rates(int64_t i, const Params<T>& P, T* __restrict__ drho_out, T* __restrict__ dv_out,
-                        T* __restrict__ de_out) {
-  // walls do not move: their rates are never used (Solver.advance masks them)
+                        T* __restrict__ de_out, T* __restrict__ mom_out) {
+  // walls do not move: their rates are never used (Solver.advance masks them); no wall is spray
   drho_out[i] = T(0);
   if (TH && (P.flags & ENERGY_OUT)) de_out[i] = T(0);
+  if (SP && (P.flags & MOMENT)) mom_out[i] = T(0);
 #pragma unroll
   for (int a = 0; a < D; ++a) dv_out[i * D + a] = T(0);
 }
 
-template <typename T, int D, int KT, bool KG, bool TH, bool KC>
+template <typename T, int D, int KT, bool KG, bool TH, bool KC, bool SP>
 TSPH_HD void wcsph_row(int64_t i, const T* __restrict__ pos, const T* __restrict__ vel, const T* __restrict__ rho,
                        const T* __restrict__ p, const T* __restrict__ cs, const T* __restrict__ m,
-                       const int8_t* __restrict__ ptype, const int64_t* __restrict__ idx, const Params<T>& P,
-                       T* __restrict__ drho_out, T* __restrict__ dv_out, T* __restrict__ de_out) {
+                       const int8_t* __restrict__ ptype, const int64_t* __restrict__ idx,
+                       const T* __restrict__ cs_spray, const Params<T>& P, T* __restrict__ drho_out,
+                       T* __restrict__ dv_out, T* __restrict__ de_out, T* __restrict__ mom_out) {
   if (ptype[i] != FLUID) {
-    wall_rates<T, D, TH>(i, P, drho_out, dv_out, de_out);
+    wall_rates<T, D, TH, SP>(i, P, drho_out, dv_out, de_out, mom_out);
     return;
   }
   RowSums<T, D> S;
   S.zero();
-  wcsph_row_part<T, D, KT, KG, TH, KC>(i, 0, 1, pos, vel, rho, p, cs, m, ptype, idx, P, S);
-  wcsph_row_finish<T, D, KG, TH, KC>(i, S, P, drho_out, dv_out, de_out);
+  wcsph_row_part<T, D, KT, KG, TH, KC, SP>(i, 0, 1, pos, vel, rho, p, cs, m, ptype, idx, cs_spray, P, S);
+  wcsph_row_finish<T, D, KG, TH, KC, SP>(i, S, P, drho_out, dv_out, de_out, mom_out);
 }
 
 template <typename T, int D, int KT>

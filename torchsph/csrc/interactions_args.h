@@ -7,13 +7,14 @@
 #include <ATen/Dispatch.h>
 
 #include <initializer_list>
+#include <optional>
 #include <tuple>
 
 #include "interactions.h"
 
 namespace torchsph_fused {
 
-using Rates = std::tuple<at::Tensor, at::Tensor, at::Tensor>;  // drho_dt, dv_dt, de_dt
+using Rates = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor>;  // drho_dt, dv_dt, de_dt, moment
 
 // TensileCorrection's coefficients as op arguments: epsilon, exponent n, W(dp) (1/m^d).
 struct TensileArgs {
@@ -22,10 +23,17 @@ struct TensileArgs {
   double w_dp = 1.0;
 };
 
+// The spray model's op arguments: alpha of the extra viscosity (SPRAY_AV; its sound speeds are
+// the tensor cs_spray).
+struct SprayArgs {
+  double alpha = 0.0;
+};
+
 template <typename T>
 Params<T> make_params(int64_t N, int64_t K, int64_t dim, at::ArrayRef<double> box, at::IntArrayRef periodic,
                       int64_t kernel, double h, int64_t flags, double alpha, double beta, double eps, double delta,
-                      double c0, double rho0, at::ArrayRef<double> gravity, const TensileArgs& tc) {
+                      double c0, double rho0, at::ArrayRef<double> gravity, const TensileArgs& tc,
+                      const SprayArgs& sp) {
   TORCH_CHECK(dim >= 1 && dim <= kMaxDim, "fused interactions: dimension must be 1, 2 or 3");
   TORCH_CHECK(static_cast<int64_t>(box.size()) == dim && static_cast<int64_t>(periodic.size()) == dim,
               "fused interactions: box and periodic need one entry per axis");
@@ -38,6 +46,10 @@ Params<T> make_params(int64_t N, int64_t K, int64_t dim, at::ArrayRef<double> bo
                 tc.w_dp);
     TORCH_CHECK(tc.n >= 1 && tc.n <= 16, "fused interactions: tc_n must be 1 to 16, got ", tc.n);
     TORCH_CHECK(tc.epsilon >= 0, "fused interactions: tc_epsilon must be >= 0, got ", tc.epsilon);
+  }
+  if (flags & SPRAY_AV) {
+    TORCH_CHECK(sp.alpha >= 0 && std::isfinite(sp.alpha), "fused interactions: alpha_spray must be >= 0, got ",
+                sp.alpha);
   }
   Params<T> P{};
   P.any_periodic = 0;
@@ -63,6 +75,7 @@ Params<T> make_params(int64_t N, int64_t K, int64_t dim, at::ArrayRef<double> bo
   P.tc_epsilon = static_cast<T>(tc.epsilon);
   P.tc_inv_w_dp = static_cast<T>(1.0 / tc.w_dp);
   P.tc_n = static_cast<int>(tc.n);
+  P.alpha_spray = static_cast<T>(sp.alpha);
   P.N = N;
   P.K = K;
   return P;
@@ -90,7 +103,9 @@ struct RatesPtrs {
   const T *pos, *vel, *rho, *p, *cs, *m;
   const int8_t* ptype;
   const int64_t* idx;
+  const T* cs_spray;  // nullptr unless flags & SPRAY_AV
   T *drho, *dv, *de;  // de: nullptr unless flags & ENERGY_OUT
+  T* mom;             // nullptr unless flags & MOMENT
 };
 
 // Device pointers of the adami_wall_pressure inputs and output.
@@ -102,16 +117,19 @@ struct WallPtrs {
   T* out;
 };
 
-// f(kg_tag, th_tag, kc_tag): the compiled variant of the row code for ``flags`` (see Variant).
+// f(kg_tag, th_tag, kc_tag, sp_tag): the compiled variant of the row code for ``flags`` (see Variant).
 template <typename F>
 void dispatch_variant(int flags, F&& f) {
   using Y = std::true_type;
   using N = std::false_type;
   switch (variant_of(flags)) {
-    case Variant::kPlain: f(N{}, N{}, N{}); break;
-    case Variant::kKG: f(Y{}, N{}, N{}); break;
-    case Variant::kTH: f(N{}, Y{}, N{}); break;
-    default: f(Y{}, Y{}, Y{}); break;
+    case Variant::kPlain: f(N{}, N{}, N{}, N{}); break;
+    case Variant::kKG: f(Y{}, N{}, N{}, N{}); break;
+    case Variant::kTH: f(N{}, Y{}, N{}, N{}); break;
+    case Variant::kAll: f(Y{}, Y{}, Y{}, N{}); break;
+    case Variant::kPlainSP: f(N{}, N{}, N{}, Y{}); break;
+    case Variant::kKGSP: f(Y{}, N{}, N{}, Y{}); break;
+    default: f(Y{}, Y{}, Y{}, Y{}); break;
   }
 }
 
@@ -119,11 +137,12 @@ void dispatch_variant(int flags, F&& f) {
 template <typename F>
 void dispatch_params(const at::Tensor& pos, int64_t K, at::ArrayRef<double> box, at::IntArrayRef periodic,
                      int64_t kernel, double h, int64_t flags, double alpha, double beta, double eps, double delta,
-                     double c0, double rho0, at::ArrayRef<double> gravity, const TensileArgs& tc, F&& f) {
+                     double c0, double rho0, at::ArrayRef<double> gravity, const TensileArgs& tc,
+                     const SprayArgs& sp, F&& f) {
   const int64_t N = pos.size(0), dim = pos.size(1);
   AT_DISPATCH_FLOATING_TYPES(pos.scalar_type(), "fused_interactions", [&] {
     const Params<scalar_t> P = make_params<scalar_t>(N, K, dim, box, periodic, kernel, h, flags, alpha, beta, eps,
-                                                     delta, c0, rho0, gravity, tc);
+                                                     delta, c0, rho0, gravity, tc, sp);
     torchsph_ext::dispatch_dim(dim, [&](auto dim_tag) {
       if (kernel == 0) f(dim_tag, std::integral_constant<int, 0>{}, P);
       else f(dim_tag, std::integral_constant<int, 1>{}, P);
@@ -132,7 +151,8 @@ void dispatch_params(const at::Tensor& pos, int64_t K, at::ArrayRef<double> box,
 }
 
 // wcsph_rates for either device: checks, contiguous inputs, outputs (de_dt (N,) when flags has an
-// ENERGY_OUT bit, else empty (0,): nothing allocated or written); run(dim_tag, kernel_tag,
+// ENERGY_OUT bit, moment (N,) when it has MOMENT, else empty (0,): nothing allocated or written;
+// cs_spray (N,) is required with SPRAY_AV and ignored without it); run(dim_tag, kernel_tag,
 // Params<T>, RatesPtrs<T>) computes the rates of all N rows.
 template <typename Run>
 Rates wcsph_rates_common(const at::Tensor& pos_in, const at::Tensor& vel_in, const at::Tensor& rho_in,
@@ -141,29 +161,47 @@ Rates wcsph_rates_common(const at::Tensor& pos_in, const at::Tensor& vel_in, con
                          at::IntArrayRef periodic, int64_t kernel, double h, int64_t flags, double alpha,
                          double beta, double eps, double delta, double c0, double rho0,
                          at::ArrayRef<double> gravity, const TensileArgs& tc, int64_t threads_per_row,
-                         Run&& run) {
+                         const std::optional<at::Tensor>& cs_spray_in, const SprayArgs& sp, Run&& run) {
   check_inputs(pos_in, {&vel_in, &rho_in, &p_in, &cs_in, &m_in}, ptype_in, idx_in);
   TORCH_CHECK(valid_threads_per_row(threads_per_row),
               "fused interactions: threads_per_row must be 1, 2, 4, 8 or 16, got ", threads_per_row);
+  const bool spray_av = (flags & SPRAY_AV) != 0, moment = (flags & MOMENT) != 0;
+  at::Tensor cs_spray;
+  if (spray_av) {
+    TORCH_CHECK(cs_spray_in.has_value() && cs_spray_in->defined(),
+                "fused interactions: flag SPRAY_AV (16384) needs the tensor cs_spray");
+    TORCH_CHECK(cs_spray_in->dim() == 1 && cs_spray_in->size(0) == pos_in.size(0),
+                "fused interactions: cs_spray must be (N,)");
+    check_inputs(pos_in, {&*cs_spray_in}, ptype_in, idx_in);
+    cs_spray = cs_spray_in->contiguous();
+  }
   const at::Tensor pos = pos_in.contiguous(), vel = vel_in.contiguous(), rho = rho_in.contiguous(),
                    p = p_in.contiguous(), cs = cs_in.contiguous(), m = m_in.contiguous(),
                    ptype = ptype_in.contiguous(), idx = idx_in.contiguous();
   const int64_t N = pos.size(0), dim = pos.size(1);
   const bool energy = (flags & ENERGY_OUT) != 0;
   at::Tensor drho = at::empty({N}, pos.options()), dv = at::empty({N, dim}, pos.options()),
-             de = at::empty({energy ? N : 0}, pos.options());
-  if (N == 0) return {drho, dv, de};
+             de = at::empty({energy ? N : 0}, pos.options()), mom = at::empty({moment ? N : 0}, pos.options());
+  if (N == 0) return {drho, dv, de, mom};
   dispatch_params(pos, idx.size(1), box, periodic, kernel, h, flags, alpha, beta, eps, delta, c0, rho0, gravity, tc,
-                  [&](auto dim_tag, auto kernel_tag, const auto& P) {
+                  sp, [&](auto dim_tag, auto kernel_tag, const auto& P) {
                     using T = std::decay_t<decltype(P.h)>;
-                    const RatesPtrs<T> ptr{pos.data_ptr<T>(), vel.data_ptr<T>(), rho.data_ptr<T>(),
-                                           p.data_ptr<T>(),   cs.data_ptr<T>(),  m.data_ptr<T>(),
-                                           ptype.data_ptr<int8_t>(), idx.data_ptr<int64_t>(),
-                                           drho.data_ptr<T>(), dv.data_ptr<T>(),
-                                           energy ? de.data_ptr<T>() : nullptr};
+                    const RatesPtrs<T> ptr{pos.data_ptr<T>(),
+                                           vel.data_ptr<T>(),
+                                           rho.data_ptr<T>(),
+                                           p.data_ptr<T>(),
+                                           cs.data_ptr<T>(),
+                                           m.data_ptr<T>(),
+                                           ptype.data_ptr<int8_t>(),
+                                           idx.data_ptr<int64_t>(),
+                                           spray_av ? cs_spray.data_ptr<T>() : nullptr,
+                                           drho.data_ptr<T>(),
+                                           dv.data_ptr<T>(),
+                                           energy ? de.data_ptr<T>() : nullptr,
+                                           moment ? mom.data_ptr<T>() : nullptr};
                     run(dim_tag, kernel_tag, P, ptr);
                   });
-  return {drho, dv, de};
+  return {drho, dv, de, mom};
 }
 
 // adami_wall_pressure for either device: checks, contiguous inputs, the output; run(dim_tag,
@@ -181,7 +219,7 @@ at::Tensor wall_pressure_common(const at::Tensor& pos_in, const at::Tensor& rho_
   at::Tensor out = at::empty({pos.size(0)}, pos.options());
   if (pos.size(0) == 0) return out;
   dispatch_params(pos, idx.size(1), box, periodic, kernel, h, 0, 0, 0, 0, 0, 0, 0, gravity, TensileArgs{},
-                  [&](auto dim_tag, auto kernel_tag, const auto& P) {
+                  SprayArgs{}, [&](auto dim_tag, auto kernel_tag, const auto& P) {
                     using T = std::decay_t<decltype(P.h)>;
                     const WallPtrs<T> ptr{pos.data_ptr<T>(), rho.data_ptr<T>(), p.data_ptr<T>(),
                                           ptype.data_ptr<int8_t>(), idx.data_ptr<int64_t>(), out.data_ptr<T>()};

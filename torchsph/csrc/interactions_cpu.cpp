@@ -12,19 +12,19 @@ Rates wcsph_rates_cpu(const at::Tensor& pos, const at::Tensor& vel, const at::Te
                       at::ArrayRef<double> box, at::IntArrayRef periodic, int64_t kernel, double h, int64_t flags,
                       double alpha, double beta, double eps, double delta, double c0, double rho0,
                       at::ArrayRef<double> gravity, double tc_epsilon, int64_t tc_n, double tc_w_dp,
-                      int64_t threads_per_row) {
+                      int64_t threads_per_row, const std::optional<at::Tensor>& cs_spray, double alpha_spray) {
   TORCH_CHECK(pos.device().is_cpu(), "wcsph_rates_cpu: CPU tensors expected");
   return wcsph_rates_common(
       pos, vel, rho, p, cs, m, ptype, idx, box, periodic, kernel, h, flags, alpha, beta, eps, delta, c0, rho0,
-      gravity, TensileArgs{tc_epsilon, tc_n, tc_w_dp}, threads_per_row,
+      gravity, TensileArgs{tc_epsilon, tc_n, tc_w_dp}, threads_per_row, cs_spray, SprayArgs{alpha_spray},
       [&](auto dim_tag, auto kernel_tag, const auto& P, const auto& x) {
         constexpr int D = decltype(dim_tag)::value, KT = decltype(kernel_tag)::value;
-        dispatch_variant(P.flags, [&](auto kg, auto th, auto kc) {
+        dispatch_variant(P.flags, [&](auto kg, auto th, auto kc, auto sp) {
           at::parallel_for(0, P.N, 512, [&](int64_t b, int64_t e) {
             for (int64_t i = b; i < e; ++i)
               wcsph_row<std::decay_t<decltype(P.h)>, D, KT, decltype(kg)::value, decltype(th)::value,
-                        decltype(kc)::value>(i, x.pos, x.vel, x.rho, x.p, x.cs, x.m, x.ptype, x.idx, P, x.drho,
-                                             x.dv, x.de);
+                        decltype(kc)::value, decltype(sp)::value>(i, x.pos, x.vel, x.rho, x.p, x.cs, x.m, x.ptype,
+                                                                  x.idx, x.cs_spray, P, x.drho, x.dv, x.de, x.mom);
           });
         });
       });

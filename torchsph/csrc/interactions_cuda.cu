@@ -20,17 +20,19 @@ __device__ __forceinline__ T group_sum(T v, int tpr) {
   return v;
 }
 
-template <typename T, int D, int KT, bool KG, bool TH, bool KC, int TPR>
+template <typename T, int D, int KT, bool KG, bool TH, bool KC, bool SP, int TPR>
 __global__ void __launch_bounds__(kThreads) wcsph_kernel(const T* __restrict__ pos, const T* __restrict__ vel,
                                                           const T* __restrict__ rho, const T* __restrict__ p,
                                                           const T* __restrict__ cs, const T* __restrict__ m,
                                                           const int8_t* __restrict__ ptype,
-                                                          const int64_t* __restrict__ idx, const Params<T> P,
+                                                          const int64_t* __restrict__ idx,
+                                                          const T* __restrict__ cs_spray, const Params<T> P,
                                                           T* __restrict__ drho, T* __restrict__ dv,
-                                                          T* __restrict__ de) {
+                                                          T* __restrict__ de, T* __restrict__ mom) {
   const int64_t t = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
   if constexpr (TPR == 1) {
-    if (t < P.N) wcsph_row<T, D, KT, KG, TH, KC>(t, pos, vel, rho, p, cs, m, ptype, idx, P, drho, dv, de);
+    if (t < P.N)
+      wcsph_row<T, D, KT, KG, TH, KC, SP>(t, pos, vel, rho, p, cs, m, ptype, idx, cs_spray, P, drho, dv, de, mom);
   } else {
     const int64_t i = t / TPR;
     const int lane = static_cast<int>(threadIdx.x % TPR);
@@ -38,11 +40,13 @@ __global__ void __launch_bounds__(kThreads) wcsph_kernel(const T* __restrict__ p
     const bool fluid = in && ptype[i] == FLUID;
     RowSums<T, D> S;
     S.zero();
-    if (fluid) wcsph_row_part<T, D, KT, KG, TH, KC>(i, lane, TPR, pos, vel, rho, p, cs, m, ptype, idx, P, S);
+    if (fluid)
+      wcsph_row_part<T, D, KT, KG, TH, KC, SP>(i, lane, TPR, pos, vel, rho, p, cs, m, ptype, idx, cs_spray, P, S);
     // every thread of the warp reaches the shuffles (no early return above)
     S.cont = group_sum(S.cont, TPR);
     S.diff = group_sum(S.diff, TPR);
     if (TH) S.de = group_sum(S.de, TPR);
+    if (SP) S.mom = group_sum(S.mom, TPR);
 #pragma unroll
     for (int a = 0; a < D; ++a) {
       S.acc[a] = group_sum(S.acc[a], TPR);
@@ -57,8 +61,8 @@ __global__ void __launch_bounds__(kThreads) wcsph_kernel(const T* __restrict__ p
       }
     }
     if (lane == 0 && in) {
-      if (fluid) wcsph_row_finish<T, D, KG, TH, KC>(i, S, P, drho, dv, de);
-      else wall_rates<T, D, TH>(i, P, drho, dv, de);
+      if (fluid) wcsph_row_finish<T, D, KG, TH, KC, SP>(i, S, P, drho, dv, de, mom);
+      else wall_rates<T, D, TH, SP>(i, P, drho, dv, de, mom);
     }
   }
 }
@@ -100,23 +104,23 @@ Rates wcsph_rates_cuda(const at::Tensor& pos, const at::Tensor& vel, const at::T
                        at::ArrayRef<double> box, at::IntArrayRef periodic, int64_t kernel, double h, int64_t flags,
                        double alpha, double beta, double eps, double delta, double c0, double rho0,
                        at::ArrayRef<double> gravity, double tc_epsilon, int64_t tc_n, double tc_w_dp,
-                       int64_t threads_per_row) {
+                       int64_t threads_per_row, const std::optional<at::Tensor>& cs_spray, double alpha_spray) {
   TORCH_CHECK(pos.is_cuda(), "wcsph_rates_cuda: CUDA tensors expected");
   const c10::cuda::CUDAGuard guard(pos.device());
   cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
   return wcsph_rates_common(
       pos, vel, rho, p, cs, m, ptype, idx, box, periodic, kernel, h, flags, alpha, beta, eps, delta, c0, rho0,
-      gravity, TensileArgs{tc_epsilon, tc_n, tc_w_dp}, threads_per_row,
+      gravity, TensileArgs{tc_epsilon, tc_n, tc_w_dp}, threads_per_row, cs_spray, SprayArgs{alpha_spray},
       [&](auto dim_tag, auto kernel_tag, const auto& P, const auto& x) {
         constexpr int D = decltype(dim_tag)::value, KT = decltype(kernel_tag)::value;
         using T = std::decay_t<decltype(P.h)>;
         const unsigned blocks = static_cast<unsigned>((P.N * threads_per_row + kThreads - 1) / kThreads);
         dispatch_tpr(static_cast<int>(threads_per_row), [&](auto ttag) {
           constexpr int TPR = decltype(ttag)::value;
-          dispatch_variant(P.flags, [&](auto kg, auto th, auto kc) {
-            wcsph_kernel<T, D, KT, decltype(kg)::value, decltype(th)::value, decltype(kc)::value, TPR>
-                <<<blocks, kThreads, 0, stream>>>(x.pos, x.vel, x.rho, x.p, x.cs, x.m, x.ptype, x.idx, P, x.drho,
-                                                  x.dv, x.de);
+          dispatch_variant(P.flags, [&](auto kg, auto th, auto kc, auto sp) {
+            wcsph_kernel<T, D, KT, decltype(kg)::value, decltype(th)::value, decltype(kc)::value,
+                         decltype(sp)::value, TPR><<<blocks, kThreads, 0, stream>>>(
+                x.pos, x.vel, x.rho, x.p, x.cs, x.m, x.ptype, x.idx, x.cs_spray, P, x.drho, x.dv, x.de, x.mom);
           });
         });
         C10_CUDA_KERNEL_LAUNCH_CHECK();
