@@ -16,8 +16,8 @@ from torchsph.runner import Runner
 from torchsph.solver import Solver
 
 
-def _solver(**over):
-    cfg = compose(["scene.H_over_dx=10"])
+def _solver(spray=False, **over):
+    cfg = compose(["scene.H_over_dx=10"] + (["scene.ambient_spray=true"] if spray else []))
     scfg = OmegaConf.to_object(cfg.solver)
     for k, v in over.items():
         setattr(scfg, k, v)
@@ -107,15 +107,16 @@ def test_graph_buffer_bookkeeping_matches_eager(monkeypatch):
         assert torch.equal(getattr(sa, f), getattr(sb, f)), f
 
 
-def test_whole_step_compile_of_graph_bodies_matches_eager(monkeypatch):
+@pytest.mark.parametrize("spray", [False, True], ids=["plain", "ambient_spray"])
+def test_whole_step_compile_of_graph_bodies_matches_eager(monkeypatch, spray):
     """compile_scope=step under CUDA graphs compiles the graph bodies whole (rebuild: wrap, list,
-    reorder; step: dt, RK stages, checks, packing into the static buffers). Run here with the
-    capture replaced by direct calls of the compiled bodies: the same steps as the eager path, to
-    round-off (float64)."""
+    reorder; step: dt, RK stages, checks, packing into the static buffers; with the spray model
+    also its moment, carried in a static buffer). Run here with the capture replaced by direct
+    calls of the compiled bodies: the same steps as the eager path, to round-off (float64)."""
     replay_graphs_by_direct_calls(monkeypatch)
     out = []
     for over in ({"compile": False}, {"compile": True, "compile_scope": "step"}):
-        sol = _solver(**over, skin=0.5, rebuild_every=3)
+        sol = _solver(spray, **over, skin=0.5, rebuild_every=3)
         sol.use_graphs = sol.graph_rebuild = True
         r = Runner(sol, sync_every=4, max_steps=10).start()
         r.advance_to(1e9)
@@ -125,6 +126,9 @@ def test_whole_step_compile_of_graph_bodies_matches_eager(monkeypatch):
     (sa, ca, na), (sb, cb, nb) = out
     assert na == nb == 10 and float(ca.t) == pytest.approx(float(cb.t), rel=1e-12)
     assert torch.equal(sa.pid, sb.pid) and torch.equal(sa.ptype, sb.ptype)
+    assert (ca.moment is None) == (cb.moment is None) == (not spray)
+    if spray:
+        torch.testing.assert_close(ca.moment, cb.moment, rtol=0, atol=1e-12)
     for f in ("pos", "vel", "rho", "p"):
         torch.testing.assert_close(getattr(sa, f), getattr(sb, f), rtol=1e-10, atol=1e-9)
 

@@ -10,7 +10,9 @@ with ``torch.load(weights_only=True)`` (no code is ever unpickled):
   last_checkpoint_t, last_checkpoint_step   the cadence of ``run.checkpoint_every(_steps)``
   n, dim    particle count and dimension
   runner    ``checkpoint_state(runner)``: state (sorted order), neighbour list and capacities,
-            reference positions, carry (t, dt, step, flags, amax, bad_step), skin, steps_run
+            reference positions, carry (t, dt, step, flags, amax, bad_step, and with the spray
+            model its moment; a file without the moment resumes with the moment of its state), skin,
+            steps_run
 
 Files in the output folder: ``checkpoint.pt`` (the latest regular one) and ``last_good.pt`` (the
 state at the start of the frame in which a run blew up). Each is written as ``NAME.tmp``,
@@ -54,7 +56,8 @@ def checkpoint_state(runner: Runner, last_good: bool = False) -> dict:
                  "order": cpu(nbrs.order), "max_neighbors": int(nbrs.max_neighbors),
                  "cell_capacity": int(nbrs.cell_capacity)},
         "ref_pos": cpu(snap.ref_pos),
-        "carry": {k: cpu(getattr(carry, k)) for k in ("t", "dt", "step", "flags", "amax", "bad_step")},
+        "carry": {k: cpu(getattr(carry, k)) for k in ("t", "dt", "step", "flags", "amax", "bad_step", "moment")
+                  if getattr(carry, k) is not None},
         "host": {"t": float(snap.t), "dt": float(snap.dt), "step_count": int(snap.step_count),
                  "steps_run": int(snap.steps_run), "skin": float(snap.skin), "regrowths": int(runner.regrowths)},
     }

@@ -10,10 +10,12 @@
           PressureGradient with or without kernel-gradient correction, under either of its guards;
           different guards in the two terms raise), plus a second pass for
           the Adami wall pressure; Gravity, StartupDamping and BeamDeposition (no pair sum) are
-          added on top. Same formulas as the pair path; tests/test_fused.py checks agreement.
-          The energy, artificial-stress and corrected-continuity terms live in other compiled
-          variants of the row code, and de/dt is only allocated when a term makes it: a scene
-          without them runs the code it ran before.
+          added on top. AmbientSpray (torchsph.spray) is evaluated in the same pass: its extra
+          viscosity (the sound speeds ``cs_spray``) and, on request, the support moment of every
+          particle (``FusedWCSPH.__call__``). Same formulas as the pair path; tests/test_fused.py checks agreement.
+          The energy, artificial-stress, corrected-continuity and spray terms live in other
+          compiled variants of the row code, and de/dt and the moment are only allocated when
+          asked for: a scene without them runs the code it ran before.
           A scene with any other term (LaminarViscosity, ArtificialConductivity, ...), or a
           boundary other than AdamiWalls, raises.
   auto    fused where the scene's terms are all covered, pairs otherwise (the default).
@@ -44,6 +46,7 @@ from .walls import AdamiWalls
 CONTINUITY, PRESSURE, AV, AV_WALLS, DD, DD_HYDRO, KGC, DD_LOCAL = 1, 2, 4, 8, 16, 32, 64, 128
 ENERGY, ENERGY_AV, TENSILE, TENSILE_ENERGY, KGC_CONT = 256, 512, 1024, 2048, 4096
 KGC_EIG = 8192  # the "eigenvalue" guard of the kernel-gradient correction (else the "trace" guard)
+SPRAY_AV, MOMENT = 16384, 32768  # torchsph.spray: the extra viscosity (cs_spray, alpha_spray); the support moment
 THERMO_TERMS = ENERGY | ENERGY_AV | TENSILE | TENSILE_ENERGY  # compiled in only where a scene has them
 ENERGY_OUT = ENERGY | ENERGY_AV | TENSILE_ENERGY  # the flags that make de/dt
 KERNEL_IDS = {"cubic_spline": 0, "wendland_c2": 1}
@@ -53,8 +56,10 @@ _FAKE_DONE: set[str] = set()
 
 
 def _fake_rates(pos, vel, rho, p, cs, m, ptype, idx, box, periodic, kernel, h, flags, alpha, beta, eps, delta, c0,
-                rho0, gravity, tc_epsilon=0.0, tc_n=4, tc_w_dp=1.0, threads_per_row=1):
-    return torch.empty_like(rho), torch.empty_like(pos), rho.new_empty(rho.shape[0] if flags & ENERGY_OUT else 0)
+                rho0, gravity, tc_epsilon=0.0, tc_n=4, tc_w_dp=1.0, threads_per_row=1, cs_spray=None, alpha_spray=0.0):
+    n = rho.shape[0]
+    return (torch.empty_like(rho), torch.empty_like(pos), rho.new_empty(n if flags & ENERGY_OUT else 0),
+            rho.new_empty(n if flags & MOMENT else 0))
 
 
 def _fake_wall(pos, rho, p, ptype, idx, box, periodic, kernel, h, gravity, threads_per_row=1):
@@ -189,46 +194,40 @@ class FusedWCSPH:
         return cls(**kw)
 
     def support_moment(self, s, nbrs, ops):
-        """torchsph.spray.support_moment (N,) by the kernel's continuity sum: with the positions for
-        the velocities and the volumes V_j = m_j / rho_j for the masses it returns
-        drho_i = sum_j V_j F_ij (x_i - x_j).r_ij = sum_j V_j F_ij r_ij^2 = -d m_i (0 on wall rows).
-        Non-periodic boxes only (across a periodic side x_i - x_j is not the minimum image r_ij)."""
-        if any(self.periodic):
-            raise ValueError("FusedWCSPH.support_moment needs a box without periodic sides")
+        """torchsph.spray.support_moment (N,) of state ``s`` as it stands (no wall pressure set), by
+        a pass of the kernel with the moment alone (0 on wall rows)."""
         d = s.pos.shape[1]
         with extensions.profile_label("torchsph.interactions.fused"):
-            drho, _, _ = ops.wcsph_rates(s.pos, s.pos, s.rho, s.p, s.cs, s.m / s.rho, s.ptype, nbrs.idx,
-                                         list(self.box), list(self.periodic), self.kernel, self.h, CONTINUITY, 0.0,
-                                         0.0, 0.01, 0.0, 0.0, 0.0, [0.0] * d, 0.0, 4, 1.0, self.threads_per_row)
-        return drho * (-1.0 / d)
+            return ops.wcsph_rates(s.pos, s.vel, s.rho, s.p, s.cs, s.m, s.ptype, nbrs.idx, list(self.box),
+                                   list(self.periodic), self.kernel, self.h, MOMENT, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0,
+                                   [0.0] * d, 0.0, 4, 1.0, self.threads_per_row)[3]
 
-    def viscosity(self, s, nbrs, ops, alpha: float, cs) -> torch.Tensor:
-        """dv/dt (N, d) of the Monaghan viscosity alone (``alpha``, beta = 0, fluid pairs) with the
-        sound speeds ``cs`` (N,) in place of the state's (torchsph.spray's extra viscosity)."""
-        d = s.pos.shape[1]
-        with extensions.profile_label("torchsph.interactions.fused"):
-            _, dv, _ = ops.wcsph_rates(s.pos, s.vel, s.rho, s.p, cs, s.m, s.ptype, nbrs.idx, list(self.box),
-                                       list(self.periodic), self.kernel, self.h, AV, float(alpha), 0.0, 0.01, 0.0,
-                                       0.0, 0.0, [0.0] * d, 0.0, 4, 1.0, self.threads_per_row)
-        return dv
-
-    def __call__(self, s, nbrs, ops, t=None):
+    def __call__(self, s, nbrs, ops, t=None, cs_spray=None, alpha_spray: float = 0.0, moment: bool = False):
         """(state with the wall pressure set, Rates) for state ``s`` on neighbour list ``nbrs`` at
-        stage time ``t`` (s; only StartupDamping and BeamDeposition read it)."""
+        stage time ``t`` (s; only StartupDamping and BeamDeposition read it). AmbientSpray in the
+        same pass: ``cs_spray`` (N,) (AmbientSpray.sound_speed_of_pairs) adds its extra viscosity
+        of Monaghan alpha ``alpha_spray`` to dv/dt; ``moment``: (state, Rates, m) with m (N,) the
+        support moment (torchsph.spray.support_moment) of the state the terms see (0 on wall rows)."""
         idx = nbrs.idx
         flags = self.flags
         if flags & TENSILE and s.e is not None:
             flags |= TENSILE_ENERGY  # as TensileCorrection: its work in de/dt when the state has e
+        if cs_spray is not None and alpha_spray:
+            flags |= SPRAY_AV
+        if moment:
+            flags |= MOMENT
         with extensions.profile_label("torchsph.interactions.fused"):
             if self.walls is not None:
                 p_w = ops.adami_wall_pressure(s.pos, s.rho, s.p, s.ptype, idx, list(self.box), list(self.periodic),
                                               self.kernel, self.h, [float(x) for x in self.walls.gravity],
                                               self.threads_per_row)
                 s = self.walls.finish(s, p_w)
-            drho, dv, de = ops.wcsph_rates(s.pos, s.vel, s.rho, s.p, s.cs, s.m, s.ptype, idx, list(self.box),
-                                           list(self.periodic), self.kernel, self.h, flags, self.alpha, self.beta,
-                                           0.01, self.delta, self.c0, self.rho0, list(self.dd_gravity),
-                                           self.tc_epsilon, self.tc_n, self.tc_w_dp, self.threads_per_row)
+            drho, dv, de, mom = ops.wcsph_rates(s.pos, s.vel, s.rho, s.p, s.cs, s.m, s.ptype, idx, list(self.box),
+                                                list(self.periodic), self.kernel, self.h, flags, self.alpha,
+                                                self.beta, 0.01, self.delta, self.c0, self.rho0,
+                                                list(self.dd_gravity), self.tc_epsilon, self.tc_n, self.tc_w_dp,
+                                                self.threads_per_row, cs_spray if flags & SPRAY_AV else None,
+                                                float(alpha_spray))
         if self.gravity is not None:
             dv = dv + (torch.tensor(self.gravity, dtype=dv.dtype, device=dv.device)
                        if torch.compiler.is_compiling() else self.gravity_tensor(dv))
@@ -237,7 +236,7 @@ class FusedWCSPH:
         rates = Rates(drho if flags & (CONTINUITY | DD) else None, dv, de if flags & ENERGY_OUT else None)
         for term in self.sources:
             rates = rates + term(s, None, t)
-        return s, rates
+        return (s, rates, mom) if moment else (s, rates)
 
 
 def resolve(mode: str, scene, kernel_name: str, h: float, device: torch.device, threads_per_row: int = 1):

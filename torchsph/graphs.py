@@ -7,6 +7,7 @@ executor keeps one set of static buffers per particle count and neighbour capaci
   F (N, nf)   pos, vel, rho, p, cs, m[, e] packed side by side (nf = 2 d + 4 [+ 1])
   ptype, pid (N,), idx (N, K), count (N,), overflow (), order (N,), ref (N, d)
   Cf = [t, dt, amax] float64, Ci = [step, flags, bad_step] int64, t_stop ()
+  M (N,)      the carry's support moment with AmbientSpray (torchsph.spray; reordered with F), else (0,)
 
 Graph ``core`` advances the buffers by one step in place (``Solver.step_on_list``). Graph
 ``both`` first wraps, rebuilds the list and reorders the buffers, then steps; it is captured
@@ -137,6 +138,8 @@ class GraphExecutor:
         self.Cf = torch.zeros(3, dtype=torch.float64, device=dev)
         self.Ci = torch.zeros(3, dtype=torch.int64, device=dev)
         self.t_stop = torch.zeros((), dtype=torch.float64, device=dev)
+        self.has_moment = sol.spray is not None
+        self.M = torch.zeros(N if self.has_moment else 0, dtype=dt, device=dev)
         self.last = {}
         self.pool = None  # the CUDA graph memory pool, made at the first capture
         self.g_core = None
@@ -156,7 +159,7 @@ class GraphExecutor:
     def buffers(self) -> tuple:
         """The static buffers a body reads and writes (what a capture saves and restores)."""
         return (self.F, self.ptype, self.pid, self.idx, self.count, self.overflow, self.order, self.ref,
-                self.Cf, self.Ci)
+                self.Cf, self.Ci, self.M)
 
     def bodies(self) -> dict:
         """The two step bodies as they run (compiled under compile_scope=step): ``rebuild_step``
@@ -168,6 +171,10 @@ class GraphExecutor:
         return self._core_run is not self._core_body
 
     # -- views of the packed state ------------------------------------------------------------
+    def _carry_of(self, Cf, Ci, M) -> Carry:
+        return Carry(t=Cf[0], dt=Cf[1], step=Ci[0], flags=Ci[1], amax=Cf[2], bad_step=Ci[2],
+                     moment=M if self.has_moment else None)
+
     def state_of(self, F, ptype, pid) -> ParticleState:
         d = self.d
         return ParticleState(pos=F[:, 0:d], vel=F[:, d:2 * d], rho=F[:, 2 * d], p=F[:, 2 * d + 1],
@@ -200,6 +207,8 @@ class GraphExecutor:
             self.Cf.copy_(torch.stack([carry.t.double(), carry.dt.double(), carry.amax.double()]))
         if not (carry.step is L.get("step") and carry.flags is L.get("flags") and carry.bad_step is L.get("bad_step")):
             self.Ci.copy_(torch.stack([carry.step, carry.flags, carry.bad_step]).to(torch.int64))
+        if self.has_moment and carry.moment is not L.get("moment"):
+            self.M.copy_(carry.moment)
         if t_stop is not L.get("t_stop"):
             self.t_stop.copy_(t_stop)
             L["t_stop"] = t_stop
@@ -210,8 +219,7 @@ class GraphExecutor:
         if self._live is None:
             s = self.state_of(self.F, self.ptype, self.pid)
             nb = NeighborList(self.idx, self.count, self.overflow, self.order, self.K, self.S)
-            carry = Carry(t=self.Cf[0], dt=self.Cf[1], step=self.Ci[0], flags=self.Ci[1], amax=self.Cf[2],
-                          bad_step=self.Ci[2])
+            carry = self._carry_of(self.Cf, self.Ci, self.M)
             self._live = (s, nb, self.ref, carry)
         return self._live
 
@@ -220,7 +228,8 @@ class GraphExecutor:
         for name in ("pos", "vel", "rho", "p", "cs", "m", "e", "ptype", "pid"):
             L[name] = getattr(s, name)
         L["nbrs"], L["idx"], L["ref"] = nb, nb.idx, ref
-        L.update(t=carry.t, dt=carry.dt, amax=carry.amax, step=carry.step, flags=carry.flags, bad_step=carry.bad_step)
+        L.update(t=carry.t, dt=carry.dt, amax=carry.amax, step=carry.step, flags=carry.flags, bad_step=carry.bad_step,
+                 moment=carry.moment)
 
     def outputs(self, rebuilt: bool, live: bool = False):
         if live:
@@ -242,8 +251,7 @@ class GraphExecutor:
         if self.sol.retiring or self.sol.groups is not None:  # a step may change types (torchsph.outflow)
             L["ptype"] = self.ptype.clone()
         s = s_views.replace(ptype=L["ptype"], pid=L["pid"])
-        Cf, Ci = self.Cf.clone(), self.Ci.clone()
-        carry = Carry(t=Cf[0], dt=Cf[1], step=Ci[0], flags=Ci[1], amax=Cf[2], bad_step=Ci[2])
+        carry = self._carry_of(self.Cf.clone(), self.Ci.clone(), self.M.clone() if self.has_moment else None)
         out = (s, L["nbrs"], L["ref"], carry)
         self._remember(*out)
         return out
@@ -270,6 +278,8 @@ class GraphExecutor:
             self.count.copy_(nb.count)
             self.overflow.copy_(nb.overflow)
             self.order.copy_(o)
+            if self.has_moment:
+                self.M.copy_(self.M[o])
             self.ref.copy_(self.F[:, 0:self.d])
             self.Ci[1:2].copy_(self.Ci[1:2] | torch.where(nb.overflow, OVERFLOW, 0))
 
@@ -278,8 +288,7 @@ class GraphExecutor:
         sol = self.sol
         s = self.state_of(self.F, self.ptype, self.pid)
         nbrs = NeighborList(self.idx, self.count, self.overflow, self.order, self.K, self.S)
-        carry = Carry(t=self.Cf[0], dt=self.Cf[1], step=self.Ci[0], flags=self.Ci[1], amax=self.Cf[2],
-                      bad_step=self.Ci[2])
+        carry = self._carry_of(self.Cf, self.Ci, self.M)
         s_new, c = sol.step_on_list(s, nbrs, self.ref, carry, self.t_stop)
         cols = [s_new.pos, s_new.vel, s_new.rho[:, None], s_new.p[:, None], s_new.cs[:, None], s_new.m[:, None]]
         if self.has_e:
@@ -290,6 +299,8 @@ class GraphExecutor:
         self.F.copy_(Fn)
         self.Cf.copy_(Cfn)
         self.Ci.copy_(Cin)
+        if self.has_moment:
+            self.M.copy_(c.moment)
         if sol.retiring or sol.groups is not None:
             self.ptype.copy_(s_new.ptype)
 

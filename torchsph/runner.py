@@ -144,6 +144,7 @@ class Runner:
                 self._rewind(snapshot)
                 self.nbrs = sol.grow(self.s, self.nbrs, flags)
                 self.s = self.s.permute(self.nbrs.order)
+                self.carry = self.carry.permute(self.nbrs.order)
                 self.ref_pos = self.s.pos
                 self.regrowths += 1
                 regrowths += 1

@@ -8,14 +8,15 @@ One step (``Solver.step``), all on the device, with no host synchronisation:
      fixed ``solver.dt``, clipped so that the step ends exactly on ``t_stop``;
   3. the integrator's stages (torchsph.integrators) over the right-hand side: the scene's
      boundary, then the sum of its terms (or the fused kernel, torchsph.fused); with AmbientSpray
-     the spray particles, marked on the step's start state, at the ambient state in every stage
-     (torchsph.spray);
+     the spray particles, marked by the support moment in the carry (from the first stage of the
+     step before), at the ambient state in every stage, their extra viscosity and the moment of
+     this step's start state made in the stages' own interaction passes (torchsph.spray);
   4. fluid particles past a side whose exit policy is "retire" are retired (torchsph.outflow);
      the health check of the new state (``health``) and the skin check (SKIN when a particle
      moved more than half the skin since the last rebuild): flag bits of torchsph.errors. In a
      batch (``groups``) the health check is per member, and a member that fails is frozen
      instead of flagged (``torchsph.outflow.Groups``);
-  5. the carry update (t, dt, step, flags, amax, bad_step; torchsph.state.Carry).
+  5. the carry update (t, dt, step, flags, amax, bad_step, and the spray's moment; torchsph.state.Carry).
 
 Execution paths (all the same arithmetic; ``tests/test_performance_paths.py`` checks they agree):
   eager          plain torch ops (solver.compile=false)
@@ -27,6 +28,8 @@ Execution paths (all the same arithmetic; ``tests/test_performance_paths.py`` ch
 """
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from .domain import side_names
@@ -37,8 +40,8 @@ from .graphs import GraphExecutor
 from .integrators import advance, apply_eos, make_integrator
 from .neighbors import NeighborSearch
 from .outflow import Groups, failure_code, park_distance, retire
-from .spray import ambient_spray, support_moment_on_list
-from .state import FLUID, RETIRED, Carry, ParticleState, Rates
+from .spray import ambient_spray, support_moment, support_moment_on_list
+from .state import FLUID, RETIRED, Carry, ParticleState
 from .terms import ArtificialViscosity, make_pairs
 
 
@@ -76,6 +79,10 @@ class Solver:
         self.retiring = scene.domain.any_retire
         self.graphs: GraphExecutor | None = None
         self.spray = ambient_spray(scene.terms)  # torchsph.spray: reset in every stage of step_on_list
+        # its extra viscosity on the pair path (the fused kernel has it in its pass)
+        self._spray_av = None
+        if self.spray is not None and self.spray.alpha:
+            self._spray_av = ArtificialViscosity(alpha=self.spray.alpha, beta=0.0)
         self._make_search()
         self.use_graphs = resolve_cuda_graphs(getattr(solver_cfg, "cuda_graphs", None), self.device, self.compiled)
         # the "cuda" neighbour op has no host sync and can sit inside a graph; the torch backend
@@ -133,10 +140,17 @@ class Solver:
         return c
 
     # -- physics ------------------------------------------------------------------------------
-    def rhs(self, s: ParticleState, t, nbrs):
-        """(state with the boundary applied, Rates): the right-hand side L(s, t) on list ``nbrs``."""
+    def rhs(self, s: ParticleState, t, nbrs, cs_spray=None, moment: bool = False):
+        """(state with the boundary applied, Rates): the right-hand side L(s, t) on list ``nbrs``.
+
+        AmbientSpray's parts in the same pass (torchsph.spray): ``cs_spray`` (N,), the sound speeds
+        of its pairs (AmbientSpray.sound_speed_of_pairs), adds its extra viscosity (Monaghan alpha
+        AmbientSpray.alpha, fluid pairs) to dv/dt; ``moment``: (state, Rates, m) with m (N,) the
+        support moment of the state the terms see (boundary applied; the fused kernel gives wall
+        rows 0)."""
+        av = self._spray_av if cs_spray is not None else None
         if self.fused is not None:
-            return self.fused(s, nbrs, self._fused_ops, t)
+            return self.fused(s, nbrs, self._fused_ops, t, cs_spray, av.alpha if av is not None else 0.0, moment)
         pr = make_pairs(s.pos, nbrs, self.kernel, self.h, self.scene.domain)
         if self.scene.boundary is not None:
             s = self.scene.boundary(s, pr)
@@ -144,23 +158,17 @@ class Solver:
         for term in self.scene.terms:
             r = term(s, pr, t)
             rates = r if rates is None else rates + r
-        return s, rates
+        if av is not None:
+            rates = rates + av(s.replace(cs=cs_spray), pr, t)
+        return (s, rates, support_moment(s, pr)) if moment else (s, rates)
 
     def support_moment(self, s: ParticleState, nbrs) -> torch.Tensor:
-        """torchsph.spray.support_moment of every particle (N,): by the fused kernel where it runs
-        (a box without periodic sides), else as a tensor expression on the list."""
-        if self.fused is not None and not self.scene.domain.any_periodic:
+        """torchsph.spray.support_moment of every particle of ``s`` as it stands (N,), in a pass of
+        its own: by the fused kernel where it runs (0 on wall rows), else as a tensor expression on
+        the list."""
+        if self.fused is not None:
             return self.fused.support_moment(s, nbrs, self._fused_ops)
         return support_moment_on_list(s, nbrs, self.kernel, self.h, self.scene.domain)
-
-    def spray_viscosity(self, s: ParticleState, nbrs, spray: torch.Tensor) -> torch.Tensor:
-        """dv/dt (N, d) of AmbientSpray's extra viscosity: Monaghan's with alpha = AmbientSpray.alpha
-        on the fluid pairs with a particle of ``spray`` (N,) bool (AmbientSpray.sound_speed_of_pairs)."""
-        cs = self.spray.sound_speed_of_pairs(s, spray)
-        if self.fused is not None:
-            return self.fused.viscosity(s, nbrs, self._fused_ops, self.spray.alpha, cs)
-        pr = make_pairs(s.pos, nbrs, self.kernel, self.h, self.scene.domain)
-        return ArtificialViscosity(alpha=self.spray.alpha, beta=0.0)(s.replace(cs=cs), pr, None).dv_dt
 
     def advance(self, s: ParticleState, r, dt) -> ParticleState:
         """The stage update s + dt L(s) with the scene's EOS (torchsph.integrators.advance)."""
@@ -289,8 +297,10 @@ class Solver:
         amax = self._amax(s, r)
         dev = self.device
         z = torch.zeros((), dtype=torch.int64, device=dev)
+        # the spray of the first step: marked by the moment of its own start state (boundary applied)
+        moment = None if self.spray is None else self.support_moment(s, nbrs)
         c = Carry(t=torch.tensor(t0, dtype=torch.float64, device=dev), dt=torch.zeros((), dtype=torch.float64, device=dev),
-                  step=z + step0, flags=z.clone(), amax=amax, bad_step=z - 1)
+                  step=z + step0, flags=z.clone(), amax=amax, bad_step=z - 1, moment=moment)
         c.dt = self.time_step(s, c)
         return c
 
@@ -314,6 +324,8 @@ class Solver:
         fresh copies, safe to keep, unless ``live``: then they are the static buffers themselves
         (no copy at all), which the next step overwrites. A loop that passes each step's outputs
         to the next step runs live and calls ``own`` on what it keeps."""
+        if self.spray is not None and carry.moment is None:  # a carry made without it: the moment of ``s``
+            carry = dataclasses.replace(carry, moment=self.support_moment(s, nbrs))
         if self.use_graphs:
             g = self.graphs
             if g is None or not g.matches(s, nbrs):
@@ -326,7 +338,7 @@ class Solver:
                 s = s.permute(nbrs.order)
             ref_pos = s.pos
             carry = Carry(carry.t, carry.dt, carry.step, carry.flags | torch.where(nbrs.overflow, OVERFLOW, 0),
-                          carry.amax, carry.bad_step)
+                          carry.amax, carry.bad_step, carry.moment).permute(nbrs.order)
         s_new, new = self._step_on_list(s, nbrs, ref_pos, carry, t_stop)
         return s_new, nbrs, ref_pos, new
 
@@ -345,23 +357,25 @@ class Solver:
         last = dt_stab >= remaining
         dt = torch.minimum(dt_stab, remaining)
 
-        # spray (torchsph.spray): marked on the step's start state, at the ambient state in every stage,
-        # its extra viscosity evaluated on the start state and added to the rates of every stage
-        spray = dv_spray = None
-        if self.spray is not None:
-            with profile_label("torchsph.interactions"):
-                spray = self.spray.marked(s, self.support_moment(s, nbrs))
-                if self.spray.alpha:
-                    dv_spray = self.spray_viscosity(self.spray.reset(s, spray, self.scene.eos), nbrs, spray)
+        # spray (torchsph.spray): marked by the carried moment (the first stage's of the step before,
+        # or of the run's start state), at the ambient state in every stage; each stage's pass adds
+        # the extra viscosity at the stage state, and the first one gives the moment of this step's
+        # start state to the next step
+        spray = self.spray.marked(s, carry.moment) if self.spray is not None else None
+        moments = []
 
         def rhs(st, t):
             if spray is None:
                 with profile_label("torchsph.interactions"):
                     return self.rhs_fn(st, t, nbrs)
             st = self.spray.reset(st, spray, self.scene.eos)
+            cs = self.spray.sound_speed_of_pairs(st, spray) if self.spray.alpha else None
             with profile_label("torchsph.interactions"):
-                st, r = self.rhs_fn(st, t, nbrs)
-            return st, (r if dv_spray is None else r + Rates(None, dv_spray))
+                if moments:
+                    return self.rhs_fn(st, t, nbrs, cs)
+                st, r, m = self.rhs_fn(st, t, nbrs, cs, True)
+            moments.append(m)
+            return st, r
 
         def update(st, r, dt_):
             with profile_label("torchsph.update"):
@@ -387,7 +401,8 @@ class Solver:
         bad_step = torch.where((flags != 0) & (carry.bad_step < 0), carry.step, carry.bad_step)
         new = Carry(t=torch.where(last, t_stop, carry.t + dt), dt=torch.where(moved, dt_stab, carry.dt),
                     step=carry.step + moved.to(torch.int64), flags=flags,
-                    amax=torch.where(moved, self._amax(s, r0), carry.amax.double()), bad_step=bad_step)
+                    amax=torch.where(moved, self._amax(s, r0), carry.amax.double()), bad_step=bad_step,
+                    moment=moments[0] if moments else None)
         return s_new, new
 
     def grow(self, s: ParticleState, nbrs, flags: int):

@@ -9,7 +9,9 @@ ParticleState fields (N particles, dim d):
   FROZEN - flags (every particle of a batch member that failed, with the failure's flag bits
   0 < flags < 64 of torchsph.errors; torchsph.outflow).
 Rates: drho_dt (N,), dv_dt (N, d), de_dt (N,) or None.
-Carry: the scalars of the time-step loop, kept on the device (t, dt, step, flags, amax, bad_step).
+Carry: what the time-step loop carries from step to step, kept on the device: the scalars t, dt,
+step, flags, amax, bad_step, and with torchsph.spray.AmbientSpray the support moment (N,) of every
+particle (in the state's order: permuted with it).
 """
 from __future__ import annotations
 
@@ -92,9 +94,11 @@ class Rates:
 
 @dataclass
 class Carry:
-    """Scalars of the loop, all device tensors: t, dt (float64, s), step (int64), flags (int64,
+    """What the loop carries, all device tensors: t, dt (float64, s), step (int64), flags (int64,
     the bits of ``torchsph.errors``), amax (max |dv/dt| of the last step, m/s^2), bad_step (first
-    step that raised a flag, -1 while none did)."""
+    step that raised a flag, -1 while none did); moment (N,): with AmbientSpray the support moment
+    tr(M_i)/d of every particle from the first stage of the last step (torchsph.spray), which marks
+    the spray of the next step, else None."""
 
     t: torch.Tensor
     dt: torch.Tensor
@@ -102,6 +106,12 @@ class Carry:
     flags: torch.Tensor
     amax: torch.Tensor
     bad_step: torch.Tensor
+    moment: torch.Tensor | None = None
 
     def clone(self) -> "Carry":
-        return Carry(*(x.clone() for x in (self.t, self.dt, self.step, self.flags, self.amax, self.bad_step)))
+        return Carry(*(x.clone() for x in (self.t, self.dt, self.step, self.flags, self.amax, self.bad_step)),
+                     moment=None if self.moment is None else self.moment.clone())
+
+    def permute(self, order: torch.Tensor) -> "Carry":
+        """The carry of a state reordered by ``order`` (ParticleState.permute): the moment follows."""
+        return self if self.moment is None else replace(self, moment=self.moment[order])
