@@ -422,6 +422,6 @@ def test_the_parameters_of_kept_and_replaced_seeds_are_read_and_drawn(tmp_path, 
 def test_the_dam_break_recipes_turn_the_spray_model_on_and_the_scene_leaves_it_off():
     from torchsph.scenes.dam_break import DamBreakConfig
 
-    assert DamBreakConfig().ambient_spray is False  # its two extra pair passes cost 20-60 % a step on a GPU
+    assert DamBreakConfig().ambient_spray is False  # its cost a step: docs/robustness.md#spray
     for recipe in ("dam_break_2d", "dam_break_2d_lb"):
         assert compose([f"dataset={recipe}"]).scene.ambient_spray is True

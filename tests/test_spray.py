@@ -89,6 +89,114 @@ def test_fused_and_pairs_agree_on_spray():
     assert torch.allclose(a.vel, b.vel, rtol=0, atol=1e-10) and torch.allclose(a.pos, b.pos, rtol=0, atol=1e-12)
 
 
+class _CountingOps:
+    """The fused op namespace with a count of the calls of each op."""
+
+    def __init__(self, ops):
+        self.ops, self.calls = ops, {}
+
+    def __getattr__(self, name):
+        fn = getattr(self.ops, name)
+
+        def call(*a, **k):
+            self.calls[name] = self.calls.get(name, 0) + 1
+            return fn(*a, **k)
+        return call
+
+
+@pytest.mark.parametrize("mode", ["pairs", "fused"])
+def test_spray_adds_no_interaction_pass(mode, monkeypatch):
+    """The colliding pair (both particles spray) over 10 steps: with the spray model a step makes
+    one interaction pass per stage of TVD-RK3, as without it (the fused op's calls; on the pair
+    path the pair geometries built and the separate moment sums), the marks coming from the
+    moment that the first stage's pass leaves in the carry."""
+    import torchsph.solver as solver_module
+
+    pos, vel = [[0.0, 0.0], [3.0, 0.0]], [[2.0, 0.0], [-2.0, 0.0]]
+    passes = {}
+    for spray in (False, True):
+        sol = _solver(pos, vel, spray, mode)
+        r = Runner(sol, max_steps=10).start()
+        counted = {"pairs": 0}
+        for name in ("make_pairs", "support_moment_on_list"):
+            fn = getattr(solver_module, name)
+
+            def wrapped(*a, _fn=fn, **k):
+                counted["pairs"] += 1
+                return _fn(*a, **k)
+            monkeypatch.setattr(solver_module, name, wrapped)
+        if mode == "fused":
+            sol._fused_ops = _CountingOps(sol._fused_ops)
+        r.advance_to(1.0)
+        monkeypatch.undo()
+        assert r.step_count == 10
+        passes[spray] = sol._fused_ops.calls if mode == "fused" else counted
+        if spray:
+            assert bool(sol.spray.marked(r.s, r.carry.moment).all())  # both particles are spray
+    assert passes[True] == passes[False] == ({"wcsph_rates": 30} if mode == "fused" else {"pairs": 30})
+
+
+def _moment_all_pairs(s, sol):
+    """support_moment over every pair of particles (no list), as a check of the list-based sums."""
+    r_ij = s.pos[:, None, :] - s.pos[None, :, :]
+    r2 = (r_ij * r_ij).sum(-1)
+    F = sol.kernel.grad_factor(torch.sqrt(r2), sol.h)
+    return ((s.m / s.rho)[None, :] * -F * r2).sum(1) / s.dim
+
+
+@pytest.mark.parametrize("graphs", [False, True], ids=["eager", "graph_bodies"])
+def test_spray_marks_follow_the_particle_order(graphs, monkeypatch):
+    """The dam break (H/10, spray on) over 0.4 s with a list rebuild, and so a reordering, every
+    step: the moment that marks a step's spray (carried from the step before) belongs to the
+    particles of the step's start state, to within what a step changes it (a misaligned one is
+    off by 0.3-1 between the bulk, the surface and the walls), on the eager step and on the
+    CUDA-graph path's static buffers (bodies called directly), which agree bit for bit."""
+    from support import replay_graphs_by_direct_calls
+
+    replay_graphs_by_direct_calls(monkeypatch)
+    seen = []
+    marked = AmbientSpray.marked
+
+    def recording(self, s, moment):
+        seen.append((s, moment))
+        return marked(self, s, moment)
+    monkeypatch.setattr(AmbientSpray, "marked", recording)
+    out = []
+    for g in sorted({False, graphs}):
+        seen.clear()
+        cfg = compose(["scene.H_over_dx=10", "scene.ambient_spray=true", "solver.rebuild_every=1"])
+        sol = Solver(build_scene(cfg), OmegaConf.to_object(cfg.solver), "cpu", torch.float64)
+        sol.use_graphs = sol.graph_rebuild = g
+        r = Runner(sol, sync_every=7).start()
+        pid0 = r.s.pid.clone()
+        r.advance_to(0.4)
+        assert not torch.equal(r.s.pid, pid0) and len(seen) == r.step_count  # reordered; one marking a step
+        worst = max(float((m - _moment_all_pairs(s, sol))[s.ptype == 0].abs().max()) for s, m in seen[::5])
+        assert worst < 0.05
+        out.append(r.s)
+    if graphs:
+        sa, sb = out
+        assert torch.equal(sa.pos, sb.pos) and torch.equal(sa.vel, sb.vel) and torch.equal(sa.rho, sb.rho)
+
+
+def test_restart_carries_the_moment():
+    """A checkpoint holds the carried moment: a run of the colliding pair restarted from one after
+    8 steps goes on bit for bit; one without the moment (marks then from the moment of the restart
+    state) goes on as a run of the same model."""
+    from torchsph.checkpoint import checkpoint_state, restore
+
+    pos, vel = [[0.0, 0.0], [3.0, 0.0]], [[2.0, 0.0], [-2.0, 0.0]]
+    whole = Runner(_solver(pos, vel, True), max_steps=16).start().advance_to(1.0)
+    first = Runner(_solver(pos, vel, True), max_steps=8).start().advance_to(1.0)
+    d = checkpoint_state(first)
+    assert d["carry"]["moment"].shape == (2,)
+    again = restore(Runner(_solver(pos, vel, True), max_steps=16), d).advance_to(1.0)
+    assert torch.equal(again.s.vel, whole.s.vel) and torch.equal(again.carry.moment, whole.carry.moment)
+    d["carry"].pop("moment")
+    bare = restore(Runner(_solver(pos, vel, True), max_steps=16), d).advance_to(1.0)
+    assert torch.allclose(bare.s.vel, whole.s.vel, rtol=0, atol=1e-9)
+
+
 def test_oblique_collision_does_not_pump_speed():
     """A particle moving at 3 m/s along x is hit from above by one falling at 3 m/s: the elastic
     collision hands it the other's normal velocity, |v| -> 4.1 m/s (up to sqrt(3^2 + 3^2): the

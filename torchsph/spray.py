@@ -13,8 +13,8 @@ two droplets that meet coalesce or splash; they do not bounce off a pressure spr
 resolution does not have.
 
 ``AmbientSpray`` (a scene term, listed with the others in ``Scene.terms``): in every stage of
-the integrator (on every execution path: the solver's step does it, around the interaction
-kernels), a fluid particle i with
+the integrator (on every execution path: the solver's step does it, around and inside the
+interaction pass), a fluid particle i with
 
     m_i = tr(M_i) / d < min_moment,   M_i = sum_j V_j (-F_ij) r_ij (x) r_ij
 
@@ -32,9 +32,22 @@ each other, and the clumps that form explode when they rejoin the liquid (H/50: 
 droplet that comes back to the bulk or to a wall is resolved again before it touches them (their
 particles fill its support) and starts from ambient pressure.
 
-The marks and the extra viscosity are evaluated once per time step, on the step's start state
-(``Solver.step_on_list``: two passes of the fused kernel where it runs, one continuity sum for
-the moment and one viscosity sum); the reset to the ambient state is applied in every stage.
+Evaluation (``Solver.step_on_list``), with no interaction pass of its own: the moments come out
+of the interaction pass of the first stage of a step, which is at the step's start state (the
+same neighbour loop: the fused kernel's flag MOMENT, ``support_moment`` of the pairs on the pair
+path), and travel in the step loop's carry (``torchsph.state.Carry.moment``, reordered with the
+particles at a list rebuild) to mark the spray of the next step. The marks of step n thus come
+from the start state of step n - 1, one step old: a step moves a particle by under 0.15 h (the
+acoustic CFL limit 0.75 h / (c + |v|) of the dam break, c0 = 50 m/s, |v| up to 12 m/s) against
+a support of radius 2 h, so m_i changes little from one step to the next (under 0.05 over the
+H/10 dam break's collapse, tests/test_spray.py) and a particle is marked or released at most
+one step late. The first step of a run is marked by the moment of its own start state, from a
+separate pass made once (``Solver.initial_carry``; also the step after a resume from a
+checkpoint that holds no moment). The marks hold for every stage of the step: the reset to the ambient state is applied
+before each stage's pass, and the extra viscosity is evaluated in each stage's pass at the stage
+state (the sound speeds ``sound_speed_of_pairs`` of the reset state as an input of the pass:
+the fused kernel's flag SPRAY_AV, an ArtificialViscosity sum on the pair path), as every other
+term of the right-hand side is.
 
 Values of m_i for Wendland C2 at h = 1.3 dx (2D): a full regular support 0.974, a plane free
 surface 0.63 in its outer row, the right-angled corner of a free surface (the top corner of a
@@ -89,11 +102,12 @@ class AmbientSpray:
     """Spray particles (``support_moment`` < ``min_moment``) at the ambient density ``rho_ambient``
     (kg/m^3) and the EOS's pressure and sound speed there, with an extra Monaghan viscosity
     ``alpha`` on the fluid pairs with a spray particle. ``Solver.step_on_list`` marks them
-    (``marked``) and evaluates the extra viscosity (``Solver.spray_viscosity``) once per step, on
-    the step's start state, and resets them (``reset``) before every right-hand-side evaluation of
-    the step. The moment comes from ``support_moment_on_list`` on the pair path and from the fused
-    kernel's continuity sum on the fused one (``torchsph.fused.FusedWCSPH.support_moment``). As a
-    term its rates are zero (the solver adds the viscosity)."""
+    (``marked``) once per step from the moment in the carry (the first stage's of the step before,
+    see the module docstring), resets them (``reset``) before every right-hand-side evaluation of
+    the step, and passes ``sound_speed_of_pairs`` to each evaluation (``Solver.rhs``), whose
+    interaction pass adds the extra viscosity and, in the first stage, returns the moment: the
+    fused kernel in its one pass (``torchsph.fused.FusedWCSPH.__call__``), the pair path from the
+    stage's pairs. As a term its rates are zero (the solver adds the viscosity)."""
 
     rho_ambient: float
     min_moment: float = DEFAULT_MIN_MOMENT

@@ -8,9 +8,8 @@ the water holds no tension (``tension=false``: p >= 0, rho >= rho0, as a free-su
 ambient pressure; it removes the drag that a stretched tip otherwise feels): together they halve
 the surge-front lag at H/dx = 40 (results/validation/validation_dam_break.md). ``scene.kernel_correction=false
 scene.tension=true scene.alpha=0.02`` is the plain delta-SPH of the earlier runs. With
-``scene.ambient_spray=true`` (the dataset recipes' choice; off by default: its two extra pair
-passes a step cost 20 % at 6.5k to 60 % at 4M particles on an H100, docs/robustness.md) spray
-particles (at most about two neighbours: kernel moment tr(M_i)/2 < ``spray_moment``) are held at
+``scene.ambient_spray=true`` (the dataset recipes' choice; off by default, for its cost a step,
+docs/robustness.md) spray particles (at most about two neighbours: kernel moment tr(M_i)/2 < ``spray_moment``) are held at
 rho0 and p = 0 in every stage and their pairs get the extra artificial viscosity ``spray_alpha``
 (torchsph.spray), so that two of them that meet coalesce instead of bouncing off each other's
 continuity pressure.
