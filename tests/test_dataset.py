@@ -233,6 +233,23 @@ def test_generate_killed_and_resumed_then_merged_and_checked(tmp_path):
         check_dataset(root)
 
 
+def test_the_same_config_regenerates_the_dataset_bit_for_bit(tmp_path):
+    """Two fresh folders, one config: the same folder name (the config hash) and the same arrays
+    in every split, bit for bit, and the same statistics; so a training run can be continued on a
+    dataset made again from its config."""
+    roots = [pipeline.generate(compose(TINY + [f"output.dir={tmp_path / k}"])) for k in ("a", "b")]
+    assert roots[0].name == roots[1].name
+    for split in ("train", "valid", "test"):
+        with h5py.File(roots[0] / f"{split}.h5") as fa, h5py.File(roots[1] / f"{split}.h5") as fb:
+            assert sorted(fa) == sorted(fb)
+            for key in fa:
+                for name in fa[key]:
+                    np.testing.assert_array_equal(fa[key][name][()], fb[key][name][()])
+    ma, mb = (json.loads((r / "metadata.json").read_text()) for r in roots)
+    for k in ("vel_mean", "vel_std", "acc_mean", "acc_std", "bounds", "dx"):
+        assert ma[k] == mb[k]
+
+
 def test_fields_beside_position_are_written_when_named(tmp_path):
     cfg = compose(TINY + [f"output.dir={tmp_path / 'out'}", "dataset.fields=[pressure,velocity]"])
     root = pipeline.generate(cfg)

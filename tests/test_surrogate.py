@@ -183,6 +183,36 @@ def test_oracle_rollout_reproduces_the_trajectory(dataset):
     assert float(err) < 1e-12
 
 
+@pytest.mark.parametrize("kind", ["nan", "fling"])
+def test_diverged_rollout_is_reported_with_its_step(dataset, kind):
+    """A model that turns non-finite, or flings particles far out of the box (which overflows any
+    graph capacity), from step 3 on: RolloutDiverged at step 3 with the 3 frames before it."""
+    from torchsph.surrogate.data import WindowDataset, load_info
+    from torchsph.surrogate.features import Normalization, domain_of
+    from torchsph.surrogate.graph import RadiusGraph
+    from torchsph.surrogate.simulator import RolloutDiverged, Simulator, rollout
+
+    info = load_info(dataset)
+    w = WindowDataset(dataset, "test", 6, 10, info)[0]
+    pos, ptype = w["position"][None].float(), w["particle_type"][None]
+    norm = Normalization.from_metadata(info.metadata, 1e-3)
+    dom = domain_of(info)
+    calls = []
+
+    def model(nodes, edges, pt, senders, mask, receivers=None):
+        calls.append(1)
+        acc = torch.zeros(nodes.shape[0], 2)
+        if len(calls) % 10 > 3 or len(calls) % 10 == 0:  # steps 3.. of every pass (10 steps a pass)
+            acc[:] = float("nan") if kind == "nan" else 1e6 * torch.arange(nodes.shape[0])[:, None] / nodes.shape[0]
+        return acc
+
+    sim = Simulator(model, info, norm, RadiusGraph(dom, info.radius, safety=1.0), dom, 6)
+    with pytest.raises(RolloutDiverged, match="diverged at step 3") as err:
+        rollout(sim, pos, ptype, 10)
+    assert err.value.step == 3 and err.value.pred.shape[1] == 3
+    assert bool(torch.isfinite(err.value.pred).all())
+
+
 # ---------------------------------------------------------------------------------------------
 def test_metrics_on_known_arrays():
     from torchsph.surrogate import metrics as M

@@ -9,7 +9,12 @@ warm-up calls on a side stream, and replayed once against an eager call of the s
   features       graph, node and edge features
   forward        ``Simulator.accelerations`` under no_grad (graph, features, GNS)
   backward       forward with gradients, the loss and ``loss.backward()`` (no optimiser)
-  step           the whole training step (``torchsph.surrogate.capture.GraphedTrainStep``)
+  optimizer      backward, then the AdamW step (capturable, its learning rate a device tensor)
+  step_plain     the whole training step of ``GraphedTrainStep`` (snapshot copy, backward, AdamW,
+                 outputs), recorded by a plain ``torch.cuda.graph`` after a plain warm-up
+  step           the whole training step as ``train.cuda_graph`` records it
+                 (``torchsph.surrogate.capture.cuda_graph_capture``: last warm-up under the sync
+                 check, recorded on the warm-up's stream)
 
 For each: ok, or the error's first line and the innermost frames of its traceback, with the
 capture mode (``--modes``: global, thread_local, relaxed). ``--layout`` and ``--compile`` as in
@@ -19,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -31,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-PARTS = ("graph", "features", "forward", "backward", "step")
+PARTS = ("graph", "features", "forward", "backward", "optimizer", "step_plain", "step")
 
 
 def _part(module, opt, batch, part: str):
@@ -66,7 +72,33 @@ def _part(module, opt, batch, part: str):
         loss.backward()
         out["loss"] = loss.detach()
 
-    return {"graph": graph, "features": features, "forward": forward, "backward": backward}[part], out
+    def optimizer():
+        backward()
+        opt.step()
+
+    return {"graph": graph, "features": features, "forward": forward, "backward": backward,
+            "optimizer": optimizer}[part], out
+
+
+def plain_capture(step, body, warmup: int = 2):
+    """A GraphedTrainStep capture hook without the sync check or the warm-up's stream: two warm-up
+    calls on a side stream, the state put back, then ``torch.cuda.graph`` on its own stream."""
+    state = step.state_tensors()
+    saved = [t.clone() for t in state]
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        for _ in range(warmup):
+            body()
+    torch.cuda.current_stream().wait_stream(side)
+    with torch.no_grad():
+        torch._foreach_copy_(state, saved)
+    if step.pool is None:
+        step.pool = torch.cuda.graph_pool_handle()
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g, pool=step.pool):
+        body()
+    return g
 
 
 def probe_one(dataset: Path, part: str, mode: str, layout: str, compile_: bool) -> dict:
@@ -76,13 +108,16 @@ def probe_one(dataset: Path, part: str, mode: str, layout: str, compile_: bool) 
     from torchsph.surrogate.capture import GraphedTrainStep
 
     torch.manual_seed(0)
-    module, opt, windows = module_and_optimizer(dataset, "cuda", compile_, {}, part == "step", "auto", 2.0,
+    module, opt, windows = module_and_optimizer(dataset, "cuda", compile_, {}, part != "backward", "auto", 2.0,
                                                 layout=layout)
     batches = _batches(windows, "cuda", 1, 2)
     row = {"part": part, "mode": mode, "layout": layout, "compile": compile_}
     try:
-        if part == "step":
-            gs = GraphedTrainStep(module, opt)
+        for g in opt.param_groups:  # as GraphedTrainStep makes it: a learning rate the graph reads
+            if part != "backward" and not torch.is_tensor(g["lr"]):
+                g["lr"] = torch.tensor(float(g["lr"]), dtype=torch.float32, device="cuda")
+        if part in ("step", "step_plain"):
+            gs = GraphedTrainStep(module, opt, plain_capture if part == "step_plain" else None)
             for i in range(3):  # eager first step (Adam's state), then the recording, then a replay
                 gs(batches[i % 2], i)
             torch.cuda.synchronize()
@@ -129,12 +164,14 @@ def main(argv=None) -> int:
     if not torch.cuda.is_available():
         print("surrogate_capture_probe.py: needs a CUDA device", file=sys.stderr)
         return 2
-    jobs = [(p, m) for p in a.parts.split(",") for m in (a.modes.split(",") if p != "step" else ["thread_local"])]
+    jobs = [(p, m) for p in a.parts.split(",") for m in (a.modes.split(",") if not p.startswith("step") else ["-"])]
     base = [sys.executable, str(Path(__file__).resolve()), "--dataset", str(a.dataset), "--layout", a.layout]
     if a.compile:
         base.append("--compile")
-    procs = [(job, subprocess.Popen(base + ["--one", *job], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
-             for job in jobs]  # side by side: small parts, one GPU
+    # side by side: small parts, one GPU; JAX (a dataset's force.py) kept off the GPU
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    procs = [(job, subprocess.Popen(base + ["--one", *job], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                    env=env)) for job in jobs]
     res = {"gpu": torch.cuda.get_device_name(), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d %H:%M"),
            "dataset": str(a.dataset), "rows": []}
     for (part, mode), pr in procs:

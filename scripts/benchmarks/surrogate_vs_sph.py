@@ -121,7 +121,7 @@ def errors(fluid: np.ndarray, ref: np.ndarray, H: float, stride: int, device: st
 
 def surrogate(ckpt: Path, dataset: Path, pos: np.ndarray, ptype: np.ndarray, device: str):
     from torchsph.surrogate.rollout import load_module
-    from torchsph.surrogate.simulator import rollout
+    from torchsph.surrogate.simulator import RolloutDiverged, rollout
 
     module = load_module(ckpt, dataset, device)
     sim = module.simulator(device)
@@ -132,11 +132,15 @@ def surrogate(ckpt: Path, dataset: Path, pos: np.ndarray, ptype: np.ndarray, dev
     rollout(sim, window, pt, min(2, steps))  # warm-up: graph capacity, compilation
     _sync(device)
     t0 = time.perf_counter()
-    pred = rollout(sim, window, pt, steps)
+    diverged = None
+    try:
+        pred = rollout(sim, window, pt, steps)
+    except RolloutDiverged as err:  # the frames before it are kept and compared; the row says so
+        pred, diverged = err.pred, err.step
     _sync(device)
     wall = time.perf_counter() - t0
     full = np.concatenate([pos[:I], pred[0].cpu().double().numpy()])
-    return full, wall, steps
+    return full, wall, steps, diverged
 
 
 def main(argv=None) -> int:
@@ -192,10 +196,14 @@ def main(argv=None) -> int:
         pos = np.concatenate([ref_fluid, walls], 1)
         ptype = np.concatenate([np.zeros(ref_fluid.shape[1], int), ptype[ptype != 0]])
     log("  GNS rollout ...")
-    pred, wall, steps = surrogate(a.ckpt, a.dataset, pos, ptype, a.device)
-    rows.append({"method": "GNS", "fluid_particles": int((ptype == 0).sum()), "steps": steps,
-                 "time_per_frame_s": wall / steps, "wall_s": wall, **errors(pred[:, ptype == 0], ref_fluid, H, a.stride, a.device)})
-    log(f"    {steps} steps in {wall:.2f} s, {rows[-1]['time_per_frame_s'] * 1e3:.2f} ms/frame")
+    pred, wall, steps, diverged = surrogate(a.ckpt, a.dataset, pos, ptype, a.device)
+    # a diverged rollout: its time per frame over every step it took, its errors over the frames before
+    rows.append({"method": "GNS" if diverged is None else f"GNS (diverged at step {diverged})",
+                 "fluid_particles": int((ptype == 0).sum()), "steps": steps, "diverged_at_step": diverged,
+                 "time_per_frame_s": wall / steps, "wall_s": wall,
+                 **errors(pred[:, ptype == 0], ref_fluid[:len(pred)], H, a.stride, a.device)})
+    log(f"    {steps} steps in {wall:.2f} s, {rows[-1]['time_per_frame_s'] * 1e3:.2f} ms/frame"
+        + ("" if diverged is None else f"; diverged at step {diverged}"))
     for row in rows:
         if row["method"].startswith("SPH"):
             row.update(errors(sph_runs[float(row["method"].split("=")[1])], ref_fluid, H, a.stride, a.device))
@@ -222,7 +230,7 @@ def main(argv=None) -> int:
         for ax, key, label in ((axes[0], "sinkhorn", "Sinkhorn divergence (m^2)"), (axes[1], "front_rms", "front RMS / H")):
             for row in rows:
                 if row.get(key) is not None:
-                    ax.loglog(row["time_per_frame_s"] * 1e3, max(row[key], 1e-12), "o" if row["method"] == "GNS" else "s",
+                    ax.loglog(row["time_per_frame_s"] * 1e3, max(row[key], 1e-12), "o" if row["method"].startswith("GNS") else "s",
                               label=row["method"])
             ax.set_xlabel("time per frame (ms)")
             ax.set_ylabel(label)

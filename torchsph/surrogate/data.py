@@ -25,6 +25,7 @@ import bisect
 import hashlib
 import importlib.util
 import json
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -146,6 +147,8 @@ def _import_force(path: Path):
     spec = importlib.util.spec_from_file_location(f"torchsph_force_{hashlib.md5(str(path).encode()).hexdigest()}", path)
     module = importlib.util.module_from_spec(spec)
     shim = None
+    if "jax" not in sys.modules:  # the force is evaluated on host positions: JAX on the CPU, so that
+        os.environ.setdefault("JAX_PLATFORMS", "cpu")  # it takes no GPU memory (it preallocates 75 %)
     try:
         import jax  # noqa: F401
     except ImportError:

@@ -38,7 +38,7 @@ from .profiling import stage
 @dataclass(frozen=True)
 class EdgeList:
     """The edges of a Graph as a flat list of fixed capacity E: edge k goes from ``senders[k]`` to
-    ``receivers[k]`` where ``mask[k]``; unused entries (mask False) point from 0 to 0."""
+    ``receivers[k]`` where ``mask[k]``; an unused entry k (mask False) points from k mod M to itself."""
     senders: torch.Tensor  # (E,) int64
     receivers: torch.Tensor  # (E,) int64, ascending over the used entries
     mask: torch.Tensor  # (E,) bool
@@ -136,7 +136,7 @@ class RadiusGraph:
         for k, n in self._nbrs.items():
             self._nbrs[k] = replace(n, max_neighbors=factor * n.max_neighbors, cell_capacity=factor * n.cell_capacity)
         for k in self._edge_capacity:
-            self._edge_capacity[k] = -(-int(0.75 * factor * self._edge_capacity[k]) // 256) * 256
+            self._edge_capacity[k] *= factor
 
     def edge_capacity(self, B: int) -> int | None:
         """E of the compact list for B graphs (None before the first build or in the dense layout)."""
@@ -205,9 +205,12 @@ def compact_edges(senders: torch.Tensor, mask: torch.Tensor, capacity: int) -> t
     slot.scatter_(0, torch.where(keep, place, capacity), torch.arange(M * S, device=senders.device))
     slot = slot[:capacity]
     used = slot < M * S
+    # unused entries point from k mod M to k mod M, spread over the particles: a gather's backward
+    # (an accumulating index_put) that met thousands of copies of one index would serialise on it
+    spread = torch.arange(capacity, device=senders.device) % M
     slot = torch.where(used, slot, 0)
-    receivers = torch.where(used, slot // S, 0)
-    send = torch.where(used, senders.reshape(-1)[slot], 0)
+    receivers = torch.where(used, slot // S, spread)
+    send = torch.where(used, senders.reshape(-1)[slot], spread)
     return EdgeList(send, receivers, used), place[-1] >= capacity
 
 

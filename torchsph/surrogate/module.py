@@ -51,7 +51,7 @@ from .graph import RadiusGraph, default_backend
 from .metrics import mse_per_step
 from .model import GNS, GNSConfig
 from .profiling import stage
-from .simulator import Simulator, rollout
+from .simulator import RolloutDiverged, Simulator, rollout
 
 
 def _plain(x):
@@ -299,7 +299,11 @@ class GNSModule(pl.LightningModule):
         steps = int(self.hparams.eval["rollout_steps"])
         pos = batch["position"].float()
         ptype = batch["particle_type"].long()
-        pred = rollout(self.simulator(pos.device), pos, ptype, steps)
+        try:
+            pred = rollout(self.simulator(pos.device), pos, ptype, steps)
+        except RolloutDiverged:  # an early model can fling particles away: that window's error is infinite
+            self._val.append(torch.full((steps,), float("inf"), device=pos.device))
+            return
         true = pos[:, :, self.I:self.I + steps].permute(0, 2, 1, 3)
         self._val.append(mse_per_step(pred, true, self.domain).mean(0))
 

@@ -5,7 +5,9 @@ accelerations (B N, dim) and the graph it used; ``Simulator.step`` integrates th
 and puts kinematic particles (walls, padding) where ``kinematic_next`` says (the ground truth).
 ``rollout`` repeats the step from the first I frames of a window; it never synchronises with the
 host inside its loop: the graph's overflow flags are gathered on the device and checked once at
-the end, and on an overflow the capacity grows and the whole rollout is redone.
+the end, and on an overflow the capacity grows and the whole rollout is redone. A rollout whose
+positions become non-finite, or that flings particles out of the box (which then overflows any
+capacity), raises ``RolloutDiverged`` with the step and the frames before it.
 """
 from __future__ import annotations
 
@@ -77,10 +79,39 @@ def rollout(sim: Simulator, window: torch.Tensor, ptype: torch.Tensor, steps: in
             out.append(nxt)
             cur = torch.cat([cur[:, :, 1:], nxt[:, :, None]], 2)
         pred = torch.stack(out, 1)
+        finite = torch.isfinite(pred).all()
+        if not bool(finite):  # the one host synchronisation, with the overflow flag's below
+            raise RolloutDiverged(_first_bad_step(pred, None), pred, "non-finite positions")
         if acceleration_fn is not None or not bool(overflow):
             return pred
+        away = _first_bad_step(pred, sim)
+        if away is not None:  # particles far outside the box pile into its edge cells: no capacity holds them
+            raise RolloutDiverged(away, pred, "particles more than the connectivity radius outside the box")
         sim.graph.enlarge(2)
     raise RuntimeError(f"the radius graph still overflows after {max_regrows} regrows")
 
 
-__all__ = ["Simulator", "rollout"]
+class RolloutDiverged(RuntimeError):
+    """A rollout whose positions stopped being a physical state at step ``step`` (0-based: the
+    first predicted frame is 0); ``pred`` holds the frames before it (B, step, N, dim)."""
+
+    def __init__(self, step: int, pred: torch.Tensor, what: str):
+        super().__init__(f"the rollout diverged at step {step}: {what}")
+        self.step, self.pred = int(step), pred[:, :int(step)]
+
+
+def _first_bad_step(pred: torch.Tensor, sim) -> int | None:
+    """The first step of ``pred`` (B, T, N, dim) with a non-finite position (``sim`` None) or, given
+    the Simulator, with a particle more than the connectivity radius outside the box; else None."""
+    if sim is None:
+        bad = ~torch.isfinite(pred).all(-1)
+    else:
+        lo = torch.tensor(sim.domain.lo, dtype=pred.dtype, device=pred.device) - sim.info.radius
+        hi = torch.tensor(sim.domain.hi, dtype=pred.dtype, device=pred.device) + sim.info.radius
+        periodic = torch.tensor(sim.domain.periodic, device=pred.device)
+        bad = (((pred < lo) | (pred > hi)) & ~periodic).any(-1)
+    steps = torch.nonzero(bad.any(-1).any(0)).flatten()
+    return int(steps[0]) if steps.numel() else None
+
+
+__all__ = ["Simulator", "rollout", "RolloutDiverged"]
