@@ -455,7 +455,8 @@ def test_compact_layout_trains_as_the_dense_one(dataset, tmp_path):
         runs[layout] = [rec.losses[k] for k in sorted(rec.losses)]
     assert len(runs["compact"]) == 12
     assert runs["compact"] == pytest.approx(runs["dense"], rel=1e-4)
-    for bad, match in (("trainer.matmul_precision=tf32", "matmul_precision"), ("trainer.compile=fast", "trainer.compile")):
+    for bad, match in (("trainer.matmul_precision=tf32", "matmul_precision"), ("trainer.compile=fast", "trainer.compile"),
+                       ("train.cuda_graph_scope=all", "cuda_graph_scope")):
         with pytest.raises(ConfigError, match=match):
             fit(_cfg(dataset, tmp_path / "bad", "trainer.max_steps=1", bad))
 

@@ -55,9 +55,11 @@ def _eager_run(module, opt, batches, steps):
     return losses
 
 
-def test_recorded_step_replayed_directly_equals_the_eager_step(dataset):
+@pytest.mark.parametrize("scope", ["backward", "step"])
+def test_recorded_step_replayed_directly_equals_the_eager_step(dataset, scope):
     """6 steps with unrolls 0 and 1 (two recorded bodies), through GraphedTrainStep's static
-    buffers (direct replay) and through the eager step: the same losses and weights."""
+    buffers (direct replay) and through the eager step: the same losses and weights, with AdamW
+    after the replay (scope backward) or inside it (scope step)."""
     from torchsph.surrogate.capture import GraphedTrainStep, direct_replay
     from torchsph.surrogate.module import adamw
 
@@ -65,17 +67,21 @@ def test_recorded_step_replayed_directly_equals_the_eager_step(dataset):
     ref = _module(dataset)
     ref_losses = _eager_run(ref, adamw(ref.model.parameters(), OPTIM, "cpu"), batches, 6)
     mod = _module(dataset)
-    step = GraphedTrainStep(mod, adamw(mod.model.parameters(), OPTIM, "cpu"), capture=direct_replay)
+    step = GraphedTrainStep(mod, adamw(mod.model.parameters(), OPTIM, "cpu"), capture=direct_replay, scope=scope)
     losses = [float(step(batches[i % len(batches)], i)) for i in range(6)]
     drawn = [mod.unrolls(i, batches[0]["position"].shape[2]) for i in range(6)]
     assert sorted(set(drawn)) == [0, 1]
-    assert step.eager_steps == 1 and step.captures == len(set(drawn[1:]))  # the first step eagerly (Adam makes its state)
+    if scope == "step":  # the first step eagerly (Adam makes its state)
+        assert step.eager_steps == 1 and step.captures == len(set(drawn[1:]))
+    else:
+        assert step.eager_steps == 0 and step.captures == len(set(drawn))
     assert losses == pytest.approx(ref_losses, rel=1e-6, abs=0)
     for a, b in zip(ref.model.parameters(), mod.model.parameters()):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-9)
 
 
-def test_an_overflow_in_a_recorded_step_is_undone_and_redone(dataset):
+@pytest.mark.parametrize("scope", ["backward", "step"])
+def test_an_overflow_in_a_recorded_step_is_undone_and_redone(dataset, scope):
     """The graph's capacity is cut to 2 neighbours after the first step: the replay overflows, the
     snapshot is copied back (parameters and Adam state as before), the graph grows, the body is
     recorded anew and replayed, and the losses and weights equal those of steps that never
@@ -88,7 +94,7 @@ def test_an_overflow_in_a_recorded_step_is_undone_and_redone(dataset):
     ref_losses = _eager_run(ref, adamw(ref.model.parameters(), OPTIM, "cpu"), batches, 3)
     mod = _module(dataset, unrolls=0)
     opt = adamw(mod.model.parameters(), OPTIM, "cpu")
-    step = GraphedTrainStep(mod, opt, capture=direct_replay)
+    step = GraphedTrainStep(mod, opt, capture=direct_replay, scope=scope)
     losses = [float(step(batches[0], 0))]
     graph = mod.simulator("cpu").graph
     graph._nbrs = {k: replace(n, max_neighbors=2) for k, n in graph._nbrs.items()}
@@ -101,7 +107,8 @@ def test_an_overflow_in_a_recorded_step_is_undone_and_redone(dataset):
     assert all(float(opt.state[p]["step"]) == 3 for p in mod.model.parameters())  # the undone step did not count
 
 
-def test_lightning_with_recorded_steps_trains_the_eager_losses(dataset, tmp_path):
+@pytest.mark.parametrize("scope", ["backward", "step"])
+def test_lightning_with_recorded_steps_trains_the_eager_losses(dataset, tmp_path, scope):
     """train.cuda_graph=true under Lightning (manual step inside training_step, backward, zero_grad
     and optimiser hooks skipped, scheduler and step count as usual), direct replay: the same losses,
     step count and weights as the eager run, and a checkpoint that resumes either way."""
@@ -115,8 +122,10 @@ def test_lightning_with_recorded_steps_trains_the_eager_losses(dataset, tmp_path
     more = tuple(o.replace("max_steps=5", "max_steps=6") for o in over)
     prev = set_capture(direct_replay)
     try:
-        tr, m = fit(_cfg(dataset, tmp_path / "graph", *over, "train.cuda_graph=true"), callbacks=[rec])
-        assert m._graph_step is not None and m._graph_step.captures >= 1 and m._graph_step.eager_steps == 1
+        tr, m = fit(_cfg(dataset, tmp_path / "graph", *over, "train.cuda_graph=true", f"train.cuda_graph_scope={scope}"),
+                    callbacks=[rec])
+        assert m._graph_step is not None and m._graph_step.captures >= 1
+        assert m._graph_step.eager_steps == (1 if scope == "step" else 0)
         assert tr.global_step == tr_ref.global_step == 5
         assert sorted(rec.losses) == sorted(ref.losses) == [0, 1, 2, 3, 4]
         for s in ref.losses:
@@ -124,7 +133,8 @@ def test_lightning_with_recorded_steps_trains_the_eager_losses(dataset, tmp_path
         for a, b in zip(m_ref.model.parameters(), m.model.parameters()):
             torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-9)
         # resume the recorded run from its checkpoint, and the eager run from it too
-        tr2, _ = fit(_cfg(dataset, tmp_path / "graph", *more, "train.cuda_graph=true", "ckpt_path=auto"))
+        tr2, _ = fit(_cfg(dataset, tmp_path / "graph", *more, "train.cuda_graph=true", f"train.cuda_graph_scope={scope}",
+                          "ckpt_path=auto"))
         assert tr2.global_step == 6
     finally:
         set_capture(prev)

@@ -12,6 +12,9 @@
 #             -> OUTDIR/profile/profile.{md,json}
 #   steptime  scripts/benchmarks/surrogate_step_time.py: training step and forward, eager / compiled,
 #             fp32 / bf16 -> OUTDIR/step_time.json (with the GPU name)
+#   probe     scripts/benchmarks/surrogate_capture_probe.py: which part of the training step a CUDA
+#             graph records (graph, features, forward, backward, optimizer, the whole step plain and
+#             as train.cuda_graph records it) -> OUTDIR/capture_probe.json
 #   train     python -m torchsph.surrogate.train for TRAIN_MIN minutes of wall time
 #             (trainer.max_time), ckpt_path=auto: a second call continues the same run
 #             -> OUTDIR/run (last.ckpt, best.ckpt, learning_curve.csv, logs)
@@ -23,11 +26,11 @@
 # Environment (defaults in brackets):
 #   DEVICE [cuda]   cpu runs every step on the CPU (trainer.accelerator=cpu)
 #   DATA            dataset folder (default: the one the dataset step writes under OUTDIR/data)
-#   STEP_TMO [590]  seconds per step; DATASET_TMO, PROFILE_TMO, STEPTIME_TMO, TRAIN_TMO, ROLLOUT_TMO,
+#   STEP_TMO [590]  seconds per step; DATASET_TMO, PROFILE_TMO, STEPTIME_TMO, PROBE_TMO, TRAIN_TMO, ROLLOUT_TMO,
 #                   VS_SPH_TMO override it per step
 #   TRAIN_MIN [8]   trainer.max_time of the train step (minutes; "90s" also works)
 #   PRECISION [32-true], VAL_EVERY [5000], WINDOWS_ON_DEVICE [1] (train.windows_on_device)
-#   DATASET_ARGS, PROFILE_ARGS, STEPTIME_ARGS, TRAIN_ARGS, ROLLOUT_ARGS, VS_SPH_ARGS: extra
+#   DATASET_ARGS, PROFILE_ARGS, STEPTIME_ARGS, PROBE_ARGS, TRAIN_ARGS, ROLLOUT_ARGS, VS_SPH_ARGS: extra
 #                   arguments / overrides of each step (e.g. TRAIN_ARGS="model=gns_small")
 # OUTDIR/summary.txt lists each step's exit status (124: its timeout); OUTDIR/<step>.log its output.
 # The exit status is the number of steps that failed.
@@ -78,6 +81,9 @@ for s in $STEPS; do
     profile)
       timeout "$(tmo PROFILE)" python scripts/benchmarks/surrogate_profile.py --dataset "$D" --device "$DEVICE" \
         --windows-on-device --out "$OUTDIR/profile" ${PROFILE_ARGS:-} > "$OUTDIR/profile.log" 2>&1; rc=$? ;;
+    probe)
+      timeout "$(tmo PROBE)" python scripts/benchmarks/surrogate_capture_probe.py --dataset "$D" \
+        --out "$OUTDIR/capture_probe.json" ${PROBE_ARGS:-} > "$OUTDIR/probe.log" 2>&1; rc=$? ;;
     steptime)
       timeout "$(tmo STEPTIME)" python scripts/benchmarks/surrogate_step_time.py --dataset "$D" --device "$DEVICE" \
         --out "$OUTDIR/step_time.json" ${STEPTIME_ARGS:-} > "$OUTDIR/steptime.log" 2>&1; rc=$? ;;

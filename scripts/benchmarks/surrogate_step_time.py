@@ -50,7 +50,8 @@ def _sync(device):
 
 
 def module_and_optimizer(dataset: Path, device: str, compile_: bool, model_overrides: dict, cuda_graph: bool = False,
-                         fused: str = "auto", graph_safety: float = 2.0, unrolls: int = 0, layout: str = "dense"):
+                         fused: str = "auto", graph_safety: float = 2.0, unrolls: int = 0, layout: str = "dense",
+                         graph_scope: str = "step"):
     """(GNSModule of GNS-10-128 with ``model_overrides``, its AdamW, the train windows): the
     training setup that the step-time and profile scripts time (default noise; ``unrolls`` > 0:
     pushforward of 0 or ``unrolls`` frames with equal probability from step 1, else none). The
@@ -65,14 +66,14 @@ def module_and_optimizer(dataset: Path, device: str, compile_: bool, model_overr
         push = {"pushforward_steps": [-1, 0], "pushforward_unrolls": [0, int(unrolls)], "pushforward_probs": [1.0, 1.0]}
     else:
         push = {"pushforward_steps": [-1], "pushforward_unrolls": [0], "pushforward_probs": [1.0]}
-    train = {"noise_std": None, **push, "seed": 0, "cuda_graph": bool(cuda_graph)}
+    train = {"noise_std": None, **push, "seed": 0, "cuda_graph": bool(cuda_graph), "cuda_graph_scope": graph_scope}
     optim = {"lr": 5e-4, "lr_final": 1e-6, "lr_decay_rate": 0.1, "lr_decay_steps": 1e5, "weight_decay": 1e-8,
              "fused": fused}
     module = GNSModule(model, train, optim, {"rollout_steps": 20},
                        {"backend": "auto", "safety": float(graph_safety), "layout": layout},
                        str(dataset), None, compile_).to(device)
     dev = torch.device(device)
-    opt = adamw(module.model.parameters(), optim, dev, capturable=cuda_graph and dev.type == "cuda")
+    opt = adamw(module.model.parameters(), optim, dev, capturable=cuda_graph and graph_scope == "step" and dev.type == "cuda")
     return module, opt, WindowDataset(dataset, "train", module.I, int(unrolls))
 
 
@@ -166,22 +167,22 @@ def graph_size(module, device, batch: dict) -> dict:
 
 def measure(dataset: Path, device: str, compile_: bool, precision: str, steps: int, warmup: int, batch: int,
             model_overrides: dict, cuda_graph: bool = False, capture: str = "cuda", fused: str = "auto",
-            graph_safety: float = 2.0, layout: str = "dense", matmul: str = "highest") -> dict:
+            graph_safety: float = 2.0, layout: str = "dense", matmul: str = "highest", graph_scope: str = "backward") -> dict:
     from torchsph.surrogate.capture import GraphedTrainStep
 
     torch.manual_seed(0)
     torch.set_float32_matmul_precision(matmul)
     module, opt, windows = module_and_optimizer(dataset, device, compile_, model_overrides, cuda_graph, fused,
-                                                graph_safety, layout=layout)
+                                                graph_safety, layout=layout, graph_scope=graph_scope)
     batches = _batches(windows, device, batch)
     amp = torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=precision == "bf16")
     out = {"variant": ("compiled+graph" if compile_ else "graph") if cuda_graph else ("compiled" if compile_ else "eager"),
            "compile": compile_, "cuda_graph": cuda_graph, "precision": precision, "batch_size": batch,
-           "layout": layout, "matmul_precision": matmul,
+           "layout": layout, "matmul_precision": matmul, "graph_scope": graph_scope if cuda_graph else None,
            "optimizer": "fused" if any(g.get("fused") for g in opt.param_groups) else
            ("foreach" if torch.device(device).type == "cuda" else "loop")}
     if cuda_graph:
-        graphed = GraphedTrainStep(module, opt, _capture_fn(capture))
+        graphed = GraphedTrainStep(module, opt, _capture_fn(capture), scope=graph_scope)
         step = graphed
         step_fn = lambda i: step(batches[i % len(batches)], i)  # noqa: E731
         forward, forward_overflow = graphed_forward_fn(module, device, batches, capture)
@@ -216,7 +217,7 @@ def measure(dataset: Path, device: str, compile_: bool, precision: str, steps: i
 
 
 def check(dataset: Path, device: str, compile_: bool, n_steps: int, batch: int, model_overrides: dict,
-          capture: str = "cuda", fused: str = "auto", graph_safety: float = 2.0) -> dict:
+          capture: str = "cuda", fused: str = "auto", graph_safety: float = 2.0, graph_scope: str = "backward") -> dict:
     """Largest relative differences between ``n_steps`` recorded steps and as many eager fp32
     steps (same initial weights, batches, AdamW), with pushforward unrolls of 0 and 1 frames."""
     from torchsph.surrogate.capture import GraphedTrainStep
@@ -225,10 +226,10 @@ def check(dataset: Path, device: str, compile_: bool, n_steps: int, batch: int, 
     for graphed in (False, True):
         torch.manual_seed(0)
         module, opt, windows = module_and_optimizer(dataset, device, compile_ and graphed, model_overrides, True,
-                                                    fused, graph_safety, unrolls=1)
+                                                    fused, graph_safety, unrolls=1, graph_scope=graph_scope)
         batches = _batches(windows, device, batch)
         if graphed:
-            gs = GraphedTrainStep(module, opt, _capture_fn(capture))
+            gs = GraphedTrainStep(module, opt, _capture_fn(capture), scope=graph_scope)
             losses = [float(gs(batches[i % len(batches)], i)) for i in range(n_steps)]
             extra = {"captures": gs.captures, "eager_steps": gs.eager_steps}
         else:
@@ -284,6 +285,8 @@ def main(argv=None) -> int:
                     help="graph.layout: dense rows or the compact edge list")
     ap.add_argument("--matmul", choices=["highest", "high", "both"], default="highest",
                     help="torch.set_float32_matmul_precision (high: TF32)")
+    ap.add_argument("--graph-scope", choices=["backward", "step"], default="backward",
+                    help="train.cuda_graph_scope of the graph variants")
     ap.add_argument("--compile-mode", default=None, help="torch.compile mode of the compiled variants (e.g. reduce-overhead)")
     ap.add_argument("--num-mp-steps", type=int, default=10)
     ap.add_argument("--latent-size", type=int, default=128)
@@ -319,9 +322,9 @@ def main(argv=None) -> int:
         try:
             if kind == "measure":
                 return measure(a.dataset, a.device, cm, p, a.steps, a.warmup, a.batch_size, model, g, a.capture,
-                               a.fused, a.graph_safety, lay, mm)
+                               a.fused, a.graph_safety, lay, mm, a.graph_scope)
             return check(a.dataset, a.device, c, a.check_steps, a.batch_size, model, a.capture, a.fused,
-                         a.graph_safety)
+                         a.graph_safety, a.graph_scope)
         except Exception as err:  # one variant failing does not lose the others
             return {"variant": name if kind == "measure" else "check " + name, "compile": c, "cuda_graph": g,
                     "precision": p, "layout": lay, "matmul_precision": mm, "error": f"{type(err).__name__}: {err}"}

@@ -1,4 +1,11 @@
-"""The whole GNS training step as one CUDA graph (``train.cuda_graph``).
+"""The GNS training step as CUDA graphs (``train.cuda_graph``, ``train.cuda_graph_scope``).
+
+Scope ``backward`` (the default): the graph holds the pushforward, forward, loss and backward
+into gradient buffers that live as long as the model; the overflow flag is read after the replay
+(the step's one synchronisation), and then the AdamW step runs eagerly (fused on CUDA: a few
+launches), or, on an overflow, the graph grows and the step is recorded anew and replayed, with
+nothing to undo. No ``capturable`` optimiser is needed. Scope ``step``, described below, also
+records the AdamW step.
 
 An eager training step launches some thousand kernels (10 message-passing layers x edge MLP,
 aggregation, node MLP and layer norms, forward and backward, and AdamW over ~90 parameter
@@ -43,6 +50,8 @@ import torch
 from ..config import ConfigError
 from ..graphs import record_graph
 
+SCOPES = ("backward", "step")  # train.cuda_graph_scope: what a recorded graph holds (module docstring)
+
 
 @dataclass
 class StaticStep:
@@ -58,9 +67,12 @@ class StaticStep:
 
 def cuda_graph_capture(step: "GraphedTrainStep", body: Callable[[], None], warmup: int = 2):
     """Record ``body`` as a CUDA graph after ``warmup`` calls on a side stream; the optimiser's
-    state and the parameters are restored to their values before the warm-up
-    (torchsph.graphs.record_graph). thread_local: a data loader's pin-memory thread may allocate
-    page-locked memory meanwhile."""
+    state and the parameters (scope step) or the gradient buffers (scope backward) are restored to
+    their values before the warm-up (torchsph.graphs.record_graph). Scope step: thread_local (a
+    data loader's pin-memory thread may allocate page-locked memory meanwhile), its last warm-up
+    under the sync check. Scope backward: relaxed, the plain recording."""
+    if step.scope == "backward":
+        return record_graph(step, body, step.grads(), warmup, capture_error_mode="relaxed")
     return record_graph(step, body, step.state_tensors(), warmup, capture_error_mode="thread_local", check_sync=True)
 
 
@@ -112,11 +124,16 @@ class GraphedTrainStep:
     ``capture`` makes the replayable object from the body (``cuda_graph_capture`` on CUDA, which
     needs ``capturable`` AdamW; ``direct_replay`` runs everything but the recording, on any device)."""
 
-    def __init__(self, module, optimizer: torch.optim.Optimizer, capture=None, max_regrows: int = 4):
+    def __init__(self, module, optimizer: torch.optim.Optimizer, capture=None, max_regrows: int = 4,
+                 scope: str = "step"):
+        if scope not in SCOPES:
+            raise ConfigError(f"train.cuda_graph_scope={scope!r}; choose {' or '.join(SCOPES)}")
+        self.scope = scope
         device = next(module.model.parameters()).device
         capture = _CAPTURE[0] if capture is None else capture
         if capture is cuda_graph_capture:
             check_capturable(module, device)
+        if capture is cuda_graph_capture and scope == "step":
             if not all(g.get("capturable", False) for g in optimizer.param_groups):
                 raise ConfigError("train.cuda_graph needs AdamW(capturable=True)")
             for g in optimizer.param_groups:  # a float learning rate would be recorded as a constant
@@ -141,6 +158,15 @@ class GraphedTrainStep:
         if not self._ready:
             self._ready = all(len(self.opt.state.get(p, {})) > 0 for p in self.params())
         return self._ready
+
+    def grads(self) -> list[torch.Tensor]:
+        """The gradient buffers (scope backward): allocated once, zeroed and filled by each replay."""
+        out = []
+        for p in self.params():
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+            out.append(p.grad)
+        return out
 
     def state_tensors(self) -> list[torch.Tensor]:
         """Parameters, then every tensor of the optimiser's state (moments, step counts): what a
@@ -168,8 +194,19 @@ class GraphedTrainStep:
 
     # -- the step -----------------------------------------------------------------------------
     def _body(self, s: StaticStep, u: int) -> Callable[[], None]:
-        live, snap = self._buffers()
         module, opt = self.module, self.opt
+        if self.scope == "backward":
+            grads = self.grads()
+
+            def backward_body():
+                torch._foreach_zero_(grads)
+                loss, overflow = module.loss_on_windows(s.pos, s.noisy, s.ptype, u)
+                loss.backward()  # accumulated into the zeroed buffers, in place
+                with torch.no_grad():
+                    s.loss.copy_(loss.detach())
+                    s.overflow.copy_(overflow)
+            return backward_body
+        live, snap = self._buffers()
 
         def body():
             with torch.no_grad():
@@ -210,7 +247,7 @@ class GraphedTrainStep:
         raise RuntimeError(f"the radius graph still overflows after {self.max_regrows} enlargements")
 
     def __call__(self, batch: dict, step: int) -> torch.Tensor:
-        if not self.has_state():  # Adam makes its moments on its first step: that one runs eagerly
+        if self.scope == "step" and not self.has_state():  # Adam makes its moments on its first step: that one runs eagerly
             return self.eager_step(batch, step)
         module = self.module
         pos = batch["position"].to(self.device).float()
@@ -226,17 +263,20 @@ class GraphedTrainStep:
                 s.ptype.copy_(ptype)
             s.graph.replay()
             if not bool(s.overflow):
+                if self.scope == "backward":
+                    self.opt.step()
                 return s.loss.clone()
-            self.rollback()
+            if self.scope == "step":
+                self.rollback()
             module.grow_graph()
             self.reset()
         raise RuntimeError(f"the radius graph still overflows after {self.max_regrows} enlargements")
 
 
-def graphed_train_step(module, optimizer: torch.optim.Optimizer, capture=None) -> GraphedTrainStep:
+def graphed_train_step(module, optimizer: torch.optim.Optimizer, capture=None, scope: str = "step") -> GraphedTrainStep:
     """The recorded training step of ``module`` with ``optimizer`` (see GraphedTrainStep)."""
-    return GraphedTrainStep(module, optimizer, capture)
+    return GraphedTrainStep(module, optimizer, capture, scope=scope)
 
 
-__all__ = ["GraphedTrainStep", "StaticStep", "graphed_train_step", "cuda_graph_capture", "direct_replay",
+__all__ = ["SCOPES", "GraphedTrainStep", "StaticStep", "graphed_train_step", "cuda_graph_capture", "direct_replay",
            "DirectReplay", "check_capturable", "set_capture", "records"]

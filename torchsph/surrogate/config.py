@@ -35,7 +35,8 @@ class TrainConfig:
     pushforward_kinematic: str = "model"  # walls in unrolls: integrated with the model's output (LagrangeBench) or the truth
     num_workers: int = 2  # data-loader processes
     windows_on_device: bool = False  # hold the whole train split on the training device and slice batches there (no workers)
-    cuda_graph: bool = False  # record the whole step (forward, backward, AdamW) as CUDA graphs and replay them (torchsph.surrogate.capture)
+    cuda_graph: bool = False  # record the step as CUDA graphs and replay them (torchsph.surrogate.capture)
+    cuda_graph_scope: str = "backward"  # what a graph holds: backward (pushforward, forward, loss, backward; AdamW eager after the overflow check) | step (AdamW too)
     seed: int = 0
 
 
@@ -188,13 +189,13 @@ def validate_train(cfg) -> None:
         raise ConfigError(f"trainer.precision={tr.precision!r}; choose 32-true or bf16-mixed")
     if str(o.fused).lower() not in ("auto", "true", "false"):
         raise ConfigError(f"optim.fused={o.fused!r}; choose auto, true or false")
+    if t.cuda_graph_scope not in ("backward", "step"):
+        raise ConfigError(f"train.cuda_graph_scope={t.cuda_graph_scope!r}; choose backward or step")
     if t.cuda_graph:
         if tr.precision not in ("32-true", "32"):
             raise ConfigError(f"train.cuda_graph records fp32 steps: set trainer.precision=32-true, not {tr.precision}")
         if not (tr.devices == 1 or str(tr.devices) == "1"):
             raise ConfigError(f"train.cuda_graph runs on one device, not trainer.devices={tr.devices}")
-    if str(tr.compile).lower() not in ("auto", "true", "false"):
-        raise ConfigError(f"trainer.compile={tr.compile!r}; choose auto, true or false")
     if cfg.graph.backend not in ("auto", "torch", "cpp", "cuda"):
         raise ConfigError(f"graph.backend={cfg.graph.backend!r}; choose auto, torch, cpp or cuda")
     if not cfg.graph.safety >= 1:

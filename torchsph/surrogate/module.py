@@ -120,7 +120,8 @@ class GNSModule(pl.LightningModule):
         self._sim: Optional[Simulator] = None
         self._val: list[torch.Tensor] = []
         self._overflow: Optional[torch.Tensor] = None  # the last training step's graph overflow flag
-        self.cuda_graph = bool(train.get("cuda_graph", False))  # whole-step CUDA graphs (torchsph.surrogate.capture)
+        self.cuda_graph = bool(train.get("cuda_graph", False))  # recorded steps (torchsph.surrogate.capture)
+        self.graph_scope = str(train.get("cuda_graph_scope", "step"))  # a checkpoint from before the key recorded the whole step
         self._graph_step = None  # the GraphedTrainStep, made at the first training step
 
     # -- the learned step, on the module's device ----------------------------------------------
@@ -227,7 +228,7 @@ class GNSModule(pl.LightningModule):
             if self._graph_step is None:
                 from .capture import GraphedTrainStep
 
-                self._graph_step = GraphedTrainStep(self, self.optimizers(use_pl_optimizer=False))
+                self._graph_step = GraphedTrainStep(self, self.optimizers(use_pl_optimizer=False), scope=self.graph_scope)
             loss = self._graph_step(batch, step)
             self.log("train/loss", loss, on_step=True, batch_size=batch["position"].shape[0])
             return loss
@@ -275,7 +276,8 @@ class GNSModule(pl.LightningModule):
     def configure_optimizers(self):
         o = self.hparams.optim
         device = next(self.model.parameters()).device
-        opt = adamw(self.model.parameters(), o, device, capturable=self.cuda_graph and device.type == "cuda")
+        opt = adamw(self.model.parameters(), o, device,
+                    capturable=self.cuda_graph and self.graph_scope == "step" and device.type == "cuda")
         lr0, floor = float(o["lr"]), float(o["lr_final"])
         rate, every = float(o["lr_decay_rate"]), float(o["lr_decay_steps"])
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: max(floor / lr0, rate ** (s / every)))
