@@ -154,6 +154,7 @@ def time_joblib(overrides: list[str], jobs: int, steps: int, warmup: int) -> dic
 
 PHASES = {  # the generator's log lines (torchsph.dataset.pipeline.log) -> record keys (s)
     "stepping_s": r"steps in ([0-9.]+) s \(",
+    "first_frame_s": r"first frame interval ([0-9.]+) s",
     "host_copy_s": r"frames to the host ([0-9.]+) s of it",
     "write_s": r"work file\(s\) written in ([0-9.]+) s after stepping",
     "write_last_frames_s": r"\(last frames ([0-9.]+),",
@@ -253,7 +254,7 @@ def write(out: Path, records: list[dict], header: dict) -> None:
                          f"| {r['members']} | {r['particles']:,} each | {r['steps_total']:,} (all) | | | | "
                          f"{r['trajectories_per_hour']:.3g} (wall {r['wall_s']:.0f} s to a checked dataset) | |")
             split = ", ".join(f"{k[:-2].replace('_', ' ')} {r[k]:.1f} s" for k in (
-                "stepping_s", "host_copy_s", "write_s", "write_last_frames_s", "write_moments_s", "write_close_s",
+                "stepping_s", "first_frame_s", "host_copy_s", "write_s", "write_last_frames_s", "write_moments_s", "write_close_s",
                 "write_fsync_s", "hidden_thread_s", "batch_s", "job_s", "merge_s", "check_s") if k in r)
             if split:
                 lines.append(f"| &nbsp; phases of {r['case']} | | | | | | | {split} | |")
@@ -281,6 +282,8 @@ def main(argv=None) -> int:
     ap.add_argument("--full-batch", default="auto", help="dataset.batch_size of the --full run")
     ap.add_argument("--full-recipes", default="dam_break_2d", help="recipes of --full, comma-separated "
                     "(their own resolution; e.g. dam_break_2d,dam_break_3d)")
+    ap.add_argument("--full-repeat", type=int, default=1, help="runs of each --full recipe, each in a fresh folder "
+                    "(the first on a fresh machine pays torch.compile; the next find its cache, as a user's second run)")
     ap.add_argument("--set", action="append", default=[], help="an override for the dataset config (repeatable)")
     args = ap.parse_args(argv)
     global PROFILE
@@ -313,8 +316,10 @@ def main(argv=None) -> int:
                 torch.cuda.empty_cache()
         records.append(rec)
         write(args.out, records, header)
-    for recipe in (args.full_recipes.split(",") if args.full else []):
-        name = "full" if recipe == "dam_break_2d" else f"full {recipe}"
+    runs = [(recipe, k) for recipe in (args.full_recipes.split(",") if args.full else [])
+            for k in range(max(1, args.full_repeat))]
+    for recipe, k in runs:
+        name = ("full" if recipe == "dam_break_2d" else f"full {recipe}") + (f" (run {k + 1})" if k else "")
         print(f"dataset_speed: {name}: the whole {recipe} dataset ...", flush=True)
         over = ([f"dataset={recipe}", f"device={args.device}", *args.set] if recipe != "dam_break_2d" else overrides)
         try:

@@ -237,8 +237,11 @@ def run_batch(cfg, plan: Plan, members: list[Member], label: str = "", cache: So
             bar.close()
     n_ret = exits.count if exits is not None else 0
     sp, tail = stream.spent, stream.tail
+    ff = stream.first_frame_s
     log(f"{label}: {B} member(s), {res.particles:,} particles, {res.steps:,} steps in {res.wall_s:.1f} s "
-        f"({res.particles * res.steps / max(res.wall_s, 1e-9):.3g} particle-steps/s; frames to the host "
+        f"({res.particles * res.steps / max(res.wall_s, 1e-9):.3g} particle-steps/s; "
+        + (f"first frame interval {ff:.1f} s, any compilation and capture of the step included; " if ff is not None else "")
+        + "frames to the host "
         f"{sp['copy']:.2f} s of it), {B - len(failed)} work file(s) written in {tail['all']:.1f} s after stepping "
         f"(last frames {tail.get('last_frames', 0.0):.1f}, moments {tail.get('moments', 0.0):.1f}, "
         f"close {tail.get('close', 0.0):.1f}, fsync {tail.get('fsync', 0.0):.1f} s; while stepping "

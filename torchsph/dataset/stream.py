@@ -73,6 +73,7 @@ class WorkFileStream:
             self.free.put(torch.empty((self.chunk, n, cols), dtype=dtype, pin_memory=self.cuda))
         self.times = np.zeros(num_frames)
         self.count = 0  # frames stored
+        self.stamps: dict[int, float] = {}  # wall clock of the stores of frames 0 and 1
         self.sent = 0  # frames handed to the writer
         self.live = [True] * len(members)
         self.dropped = [False] * len(members)  # in the writer: files aborted
@@ -102,9 +103,18 @@ class WorkFileStream:
         parts = [s.pos, s.vel] + [(s.rho if f == "density" else s.p)[:, None] for f in self.extra]
         self.ring[k - self.sent] = torch.cat(parts, 1)
         self.times[k] = t
+        if k < 2:
+            self.stamps[k] = time.perf_counter()
         self.count = k + 1
         if self.count - self.sent == self.chunk:
             self._hand_over()
+
+    @property
+    def first_frame_s(self) -> float | None:
+        """Seconds from frame 0 to frame 1: the steps of the first frame interval, with the
+        compilation and capture of the step that the first of them pays (host clock; the GPU
+        work of frame 1 is queued, not waited for, so it may lag by a few steps)."""
+        return self.stamps[1] - self.stamps[0] if 1 in self.stamps and 0 in self.stamps else None
 
     def abort(self, j: int) -> None:
         """Drop member j's file (it failed); its frames from now on are not written."""
