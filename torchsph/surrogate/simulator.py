@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import torch
 
+from ..errors import SimulationError
 from .data import DatasetInfo, kinematic_mask
 from .features import Normalization, edge_features, edge_features_compact, integrate, node_features
 from .graph import Graph, RadiusGraph
@@ -91,9 +92,10 @@ def rollout(sim: Simulator, window: torch.Tensor, ptype: torch.Tensor, steps: in
     raise RuntimeError(f"the radius graph still overflows after {max_regrows} regrows")
 
 
-class RolloutDiverged(RuntimeError):
+class RolloutDiverged(SimulationError):
     """A rollout whose positions stopped being a physical state at step ``step`` (0-based: the
-    first predicted frame is 0); ``pred`` holds the frames before it (B, step, N, dim)."""
+    first predicted frame is 0); ``pred`` holds the frames before it (B, step, N, dim). A blow-up
+    of the learned model: the apps exit with the blow-up status and one line."""
 
     def __init__(self, step: int, pred: torch.Tensor, what: str):
         super().__init__(f"the rollout diverged at step {step}: {what}")
