@@ -14,7 +14,10 @@ below the scene's ``spray_moment``); and the particles retired. Per run it repor
   vmax            the largest fluid speed over the run (m/s), with its time, position, neighbours
   vmax_resolved   the same over particles with at least 4 neighbours within 2h (the bulk and the jet)
   vmax_spray      over particles with at most 3
-  retired         fluid particles retired (left through a side of the box) by the end
+  max_energy_gain_while_spray  the largest gain of specific mechanical energy v^2/2 + g y (J/kg) of a
+                  particle while it stays under 4 neighbours, since the frame it was first seen so
+                  (frames 0.01 s apart), and sqrt(2 gain) as a speed: free fall and an elastic
+                  rebound keep it, a kick by its interactions adds to it
 against the front speed 2 sqrt(g H) = 6.26 m/s. A plunging jet may exceed it by free fall
 (about sqrt(2 g 2H) = 6.3 m/s more over a fall of 2H), spray should not.
 
@@ -86,6 +89,12 @@ def run_one(res: float, variant: str, args) -> dict:
     rc = sol.kernel.support * sol.h
     best = {"all": None, "resolved": None, "spray": None}
     spray_max, frames = 0, 0
+    # speed gained while under-resolved, per particle id: the speed at the frame it was first seen
+    # with fewer than RESOLVED_NEIGHBOURS neighbours (the episode's start), until it is resolved again
+    n0 = int(sol.initial_state().n) if s0 is None else int(s0.n)
+    entry_e = torch.full((n0,), float("nan"), dtype=torch.float64)  # v^2/2 + g y at the episode's start
+    entry_t = torch.full((n0,), float("nan"), dtype=torch.float64)
+    gain_best = None
     wall0 = time.perf_counter()
     n_frames = int(round((args.t_end - t0) / scene.frame_dt))
     stopped = None
@@ -105,6 +114,24 @@ def run_one(res: float, variant: str, args) -> dict:
         nf = (near & (pr.gather(s.ptype) == FLUID)).sum(1)
         nw = near.sum(1) - nf
         spray_max = max(spray_max, int((fluid & (moment < thr)).sum()))
+        lone = (fluid & (nf + nw < RESOLVED_NEIGHBOURS)).cpu()
+        ids = s.pid.cpu()
+        lone_id = torch.zeros(n0, dtype=torch.bool)
+        lone_id[ids] = lone
+        e_id = torch.zeros(n0, dtype=torch.float64)  # specific mechanical energy, J/kg
+        e_id[ids] = (0.5 * (s.vel.double() ** 2).sum(1) + g * s.pos[:, 1].double()).cpu()
+        start = lone_id & entry_t.isnan()  # an episode starts
+        entry_e = torch.where(start, e_id, entry_e)
+        entry_t = torch.where(start, torch.full_like(entry_t, t), entry_t)
+        entry_e = torch.where(lone_id, entry_e, torch.full_like(entry_e, float("nan")))  # resolved again: it ends
+        entry_t = torch.where(lone_id, entry_t, torch.full_like(entry_t, float("nan")))
+        # energy gained since the episode started (free fall and a wall's elastic rebound keep it;
+        # a kick by the pressure of a too small support adds to it), as a speed sqrt(2 de)
+        gain = torch.where(lone_id, e_id - entry_e, torch.full_like(e_id, -1.0))
+        j = int(gain.argmax())
+        if float(gain[j]) > (gain_best["energy_gain_J_per_kg"] if gain_best else 0.0):
+            gain_best = {"energy_gain_J_per_kg": float(gain[j]), "as_speed": math.sqrt(2.0 * float(gain[j])),
+                         "pid": j, "t": round(t, 4), "since": round(float(entry_t[j]), 4)}
         for key, sel in (("all", fluid), ("resolved", fluid & (nf + nw >= RESOLVED_NEIGHBOURS)),
                          ("spray", fluid & (nf + nw < RESOLVED_NEIGHBOURS))):
             if not bool(sel.any()):
@@ -121,6 +148,7 @@ def run_one(res: float, variant: str, args) -> dict:
     rec = {"H_over_dx": res, "variant": variant, "t0": t0, "t_end": args.t_end, "frames": frames,
            "steps": r.step_count, "wall_s": round(time.perf_counter() - wall0, 1), "particles": int(r.s.n),
            "vmax": best["all"], "vmax_resolved": best["resolved"], "vmax_spray": best["spray"],
+           "max_energy_gain_while_spray": gain_best,
            "vmax_over_front_speed": best["all"]["speed"] / front if best["all"] else None,
            "front_speed_2sqrt_gH": front, "retired": retired, "stopped": stopped, "spray_particles_max": spray_max,
            "spray_moment": thr, "device": args.device_name, "torch": torch.__version__,
