@@ -30,6 +30,7 @@ import sys
 import time
 import traceback
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 
@@ -81,30 +82,18 @@ def _part(module, opt, batch, part: str):
 
 
 def plain_capture(step, body, warmup: int = 2):
-    """A GraphedTrainStep capture hook without the sync check or the warm-up's stream: two warm-up
-    calls on a side stream, the state put back, then ``torch.cuda.graph`` on its own stream."""
-    state = step.state_tensors()
-    saved = [t.clone() for t in state]
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        for _ in range(warmup):
-            body()
-    torch.cuda.current_stream().wait_stream(side)
-    with torch.no_grad():
-        torch._foreach_copy_(state, saved)
-    if step.pool is None:
-        step.pool = torch.cuda.graph_pool_handle()
-    g = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(g, pool=step.pool):
-        body()
-    return g
+    """A GraphedTrainStep capture hook without the sync check or the warm-up's stream: warm-up calls
+    on a side stream, the state put back, then ``torch.cuda.graph`` on its own stream, global mode."""
+    from torchsph.graphs import record_graph
+
+    return record_graph(step, body, step.state_tensors(), warmup, capture_error_mode="global")
 
 
 def probe_one(dataset: Path, part: str, mode: str, layout: str, compile_: bool) -> dict:
     sys.path.insert(0, str(ROOT / "scripts" / "benchmarks"))
     from surrogate_step_time import _batches, module_and_optimizer
 
+    from torchsph.graphs import record_graph
     from torchsph.surrogate.capture import GraphedTrainStep
 
     torch.manual_seed(0)
@@ -128,15 +117,7 @@ def probe_one(dataset: Path, part: str, mode: str, layout: str, compile_: bool) 
         body()
         opt.step()
         body, out = _part(module, opt, batches[0], part)
-        side = torch.cuda.Stream()
-        side.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(side):
-            for _ in range(2):
-                body()
-        torch.cuda.current_stream().wait_stream(side)
-        g = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(g, capture_error_mode=mode):
-            body()
+        g = record_graph(SimpleNamespace(pool=None), body, [], 2, capture_error_mode=mode)
         g.replay()
         torch.cuda.synchronize()
         row["ok"] = True

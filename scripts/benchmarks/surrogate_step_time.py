@@ -122,16 +122,11 @@ def graphed_forward_fn(module, device, batches, capture: str):
                 out["acc"], out["overflow"] = acc, g.overflow
         out: dict = {}
         if capture == "cuda":
-            side = torch.cuda.Stream()
-            side.wait_stream(torch.cuda.current_stream())
-            with torch.cuda.stream(side):
-                for _ in range(2):
-                    body()
-            torch.cuda.current_stream().wait_stream(side)
-            g = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(g):
-                body()
-            replay = g.replay
+            from types import SimpleNamespace
+
+            from torchsph.graphs import record_graph
+
+            replay = record_graph(SimpleNamespace(pool=None), body, [], 2).replay
         else:
             replay = body
         state.update(pos=pos, ptype=ptype, out=out, replay=replay)
