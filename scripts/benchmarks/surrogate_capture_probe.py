@@ -97,8 +97,9 @@ def probe_one(dataset: Path, part: str, mode: str, layout: str, compile_: bool) 
     from torchsph.surrogate.capture import GraphedTrainStep
 
     torch.manual_seed(0)
+    # the whole-step parts need the capturable AdamW that scope "step" makes
     module, opt, windows = module_and_optimizer(dataset, "cuda", compile_, {}, part != "backward", "auto", 2.0,
-                                                layout=layout)
+                                                layout=layout, graph_scope="step")
     batches = _batches(windows, "cuda", 1, 2)
     row = {"part": part, "mode": mode, "layout": layout, "compile": compile_}
     try:

@@ -51,7 +51,7 @@ def _sync(device):
 
 def module_and_optimizer(dataset: Path, device: str, compile_: bool, model_overrides: dict, cuda_graph: bool = False,
                          fused: str = "auto", graph_safety: float = 2.0, unrolls: int = 0, layout: str = "dense",
-                         graph_scope: str = "step"):
+                         graph_scope: str = "backward"):
     """(GNSModule of GNS-10-128 with ``model_overrides``, its AdamW, the train windows): the
     training setup that the step-time and profile scripts time (default noise; ``unrolls`` > 0:
     pushforward of 0 or ``unrolls`` frames with equal probability from step 1, else none). The

@@ -82,17 +82,18 @@ def edge_features(last: torch.Tensor, senders: torch.Tensor, mask: torch.Tensor,
     """(N, K, dim + 1) edge features for the dense graph: row i receives from ``senders[i, k]``.
 
     (x_i - x_j) / R and |x_i - x_j| / R, zero in empty slots (mask False)."""
-    dr = domain.displacement(last[:, None, :] - last[senders]) / radius
-    dr = dr * mask[..., None]
+    return _with_norm(domain.displacement(last[:, None, :] - last[senders]) / radius * mask[..., None])
+
+
+def _with_norm(dr: torch.Tensor) -> torch.Tensor:
+    """(..., dim) displacements / R -> (..., dim + 1): with their norm appended."""
     return torch.cat([dr, torch.linalg.vector_norm(dr, dim=-1, keepdim=True)], -1)
 
 
 def edge_features_compact(last: torch.Tensor, edges, radius: float, domain: Domain) -> torch.Tensor:
     """(E, dim + 1) edge features of an EdgeList (torchsph.surrogate.graph), as ``edge_features``:
     (x_i - x_j) / R and its norm for edge j -> i, zero on unused entries."""
-    dr = domain.displacement(last[edges.receivers] - last[edges.senders]) / radius
-    dr = dr * edges.mask[:, None]
-    return torch.cat([dr, torch.linalg.vector_norm(dr, dim=-1, keepdim=True)], -1)
+    return _with_norm(domain.displacement(last[edges.receivers] - last[edges.senders]) / radius * edges.mask[:, None])
 
 
 def target_acceleration(pos3: torch.Tensor, norm: Normalization, domain: Domain) -> torch.Tensor:

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from ..config import ConfigError
+from .config import TrainConfig
 from .data import kinematic_mask, load_info
 from .features import (Normalization, domain_of, integrate, num_node_features, random_walk_noise,
                        target_acceleration)
@@ -121,7 +122,7 @@ class GNSModule(pl.LightningModule):
         self._val: list[torch.Tensor] = []
         self._overflow: Optional[torch.Tensor] = None  # the last training step's graph overflow flag
         self.cuda_graph = bool(train.get("cuda_graph", False))  # recorded steps (torchsph.surrogate.capture)
-        self.graph_scope = str(train.get("cuda_graph_scope", "step"))  # a checkpoint from before the key recorded the whole step
+        self.graph_scope = str(train.get("cuda_graph_scope", TrainConfig.cuda_graph_scope))
         self._graph_step = None  # the GraphedTrainStep, made at the first training step
 
     # -- the learned step, on the module's device ----------------------------------------------
